@@ -1,0 +1,1 @@
+"""High-level model: subtask graph, parametric MDP, exact synthesis, verification, guarantees."""

@@ -1,0 +1,85 @@
+"""The `vcrl` dispatcher: help, exit codes and one-line errors."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from importlib.metadata import EntryPoint
+from pathlib import Path
+
+import pytest
+
+from runtime import cli
+from runtime.errors import ConfigError, MissionFailed, RuntimeFault
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_help_in_a_subprocess_lists_the_registered_commands() -> None:
+    out = subprocess.run([sys.executable, "-m", "runtime.cli", "--help"], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    for ep in cli.entry_points(group="vcrl.commands"):
+        assert ep.name in out.stdout
+
+
+def test_console_script_is_installed() -> None:
+    out = subprocess.run(["vcrl", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.startswith("usage: vcrl")
+
+
+def test_unknown_command_is_bad_input() -> None:
+    out = subprocess.run([sys.executable, "-m", "runtime.cli", "no-such-command"], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert "invalid choice" in out.stderr
+
+
+def _fake_plugin(exc: BaseException | None) -> None:
+    def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+        parser = subparsers.add_parser("boom")
+
+        def handler(_: argparse.Namespace) -> int:
+            if exc is not None:
+                raise exc
+            return 0
+
+        parser.set_defaults(func=handler)
+
+    sys.modules[__name__].register_boom = register  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(
+    ("exc", "code"),
+    [
+        (None, 0),
+        (MissionFailed("mission failed in c4: timeout after 25 s"), 1),
+        (ConfigError("missions/x.yaml: subtasks[3].exit.radius: must be > 0, got -1"), 2),
+        (RuntimeFault("telemetry stale for 0.31 s"), 3),
+        (ModuleNotFoundError("No module named 'torch'", name="torch"), 2),
+        (ValueError("something unexpected\nacross lines"), 3),
+    ],
+)
+def test_errors_map_to_exit_codes_and_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], exc: BaseException | None, code: int
+) -> None:
+    _fake_plugin(exc)
+    ep = EntryPoint(name="boom", value=f"{__name__}:register_boom", group="vcrl.commands")
+    monkeypatch.setattr(cli, "entry_points", lambda group: [ep])
+    assert cli.main(["boom"]) == code
+    err = capsys.readouterr().err
+    if exc is None:
+        assert err == ""
+        return
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert "Traceback" not in err
+    if isinstance(exc, ModuleNotFoundError):
+        assert "pip install 'vcrl[train]'" in err
+
+
+def test_debug_prints_the_traceback(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    _fake_plugin(ConfigError("bad"))
+    ep = EntryPoint(name="boom", value=f"{__name__}:register_boom", group="vcrl.commands")
+    monkeypatch.setattr(cli, "entry_points", lambda group: [ep])
+    assert cli.main(["--debug", "boom"]) == 2
+    assert "Traceback" in capsys.readouterr().err

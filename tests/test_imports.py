@@ -1,0 +1,71 @@
+"""Import hygiene: the robot install stays light.
+
+Every module of `runtime/` and `hlm/` is imported in a clean interpreter; none of
+the heavy stacks may get loaded. A second check blocks the heavy stacks outright
+(as on the robot, where they are not installed) and runs `vcrl --help` and
+`vcrl run --help`.
+"""
+
+from __future__ import annotations
+
+import json
+import pkgutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+HEAVY = ("torch", "stable_baselines3", "gymnasium", "pybullet", "cvxpy", "rosbags", "matplotlib")
+
+
+def _modules(package: str) -> list[str]:
+    return [package] + [f"{package}.{m.name}" for m in pkgutil.iter_modules([str(ROOT / package)])]
+
+
+@pytest.mark.parametrize("package", ["runtime", "hlm"])
+def test_importing_loads_no_heavy_stack(package: str) -> None:
+    modules = [m for m in _modules(package) if not m.endswith(".__main__")]
+    code = (
+        "import importlib, json, sys\n"
+        f"for name in {modules!r}: importlib.import_module(name)\n"
+        f"print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY!r})))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    loaded = json.loads(out.stdout)
+    assert loaded == [], f"importing {package} loaded {loaded}"
+
+
+def test_runtime_never_imports_the_other_packages() -> None:
+    for path in (ROOT / "runtime").rglob("*.py"):
+        for line_no, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            words = line.split()
+            if len(words) >= 2 and words[0] in ("import", "from"):
+                top = words[1].split(".")[0]
+                assert top not in ("training", "export", "sil", "hlm"), f"{path}:{line_no}: {line.strip()}"
+
+
+BLOCKER = """
+import sys
+HEAVY = {heavy!r}
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in HEAVY:
+            raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
+        return None
+sys.meta_path.insert(0, Block())
+from runtime.cli import main
+try:
+    main({argv!r})
+except SystemExit as exc:
+    sys.exit(exc.code)
+"""
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"]])
+def test_help_works_without_heavy_stacks(argv: list[str]) -> None:
+    code = BLOCKER.format(heavy=HEAVY, argv=argv)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "usage: vcrl" in out.stdout

@@ -1,0 +1,1 @@
+"""Low-fidelity simulator, subtask environments, PPO training, rollout estimation and the compositional loop."""

@@ -1,0 +1,9 @@
+"""Errors of the training stack."""
+
+from __future__ import annotations
+
+
+class TrainingError(Exception):
+    """Base of the training stack's errors; `exit_code` is what the CLI exits with."""
+
+    exit_code = 2
