@@ -13,25 +13,16 @@ from __future__ import annotations
 
 import argparse
 import sys
-import traceback
 from collections.abc import Callable, Sequence
 from importlib.metadata import entry_points
 
-from runtime.errors import EXIT_BAD_INPUT, EXIT_FAULT
+from runtime.errors import report_errors
 
 # Order in `vcrl --help`: the pipeline from planning to the robot and back.
 COMMAND_ORDER = (
     "demo", "plan", "train", "export", "verify", "run",
     "sil", "sil-vehicle", "replay", "assess", "plot",
 )
-
-# Which extra provides a module, for the message when it is not installed.
-EXTRA_OF_MODULE = {
-    "torch": "train", "stable_baselines3": "train", "gymnasium": "train", "onnx": "train",
-    "cvxpy": "plan", "scipy": "plan",
-    "pybullet": "sil", "pybullet_data": "sil", "rosbags": "sil", "matplotlib": "sil",
-}
-
 
 def _order(name: str) -> tuple[int, str]:
     return (COMMAND_ORDER.index(name) if name in COMMAND_ORDER else len(COMMAND_ORDER), name)
@@ -50,46 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Callable[[argparse.Namespace], int | None] = args.func
-    try:
-        return int(handler(args) or 0)
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
-    except ModuleNotFoundError as exc:
-        if args.debug:
-            traceback.print_exc()
-        top = (exc.name or "").split(".")[0]
-        extra = EXTRA_OF_MODULE.get(top)
-        if extra is None:
-            print(f"error: internal: {_one_line(exc)} (run with --debug for the traceback)", file=sys.stderr)
-            return EXIT_FAULT
-        print(
-            f"error: vcrl {args.command} needs the '{extra}' extra, not installed here "
-            f"(no module {top!r}): pip install 'vcrl[{extra}]'",
-            file=sys.stderr,
-        )
-        return EXIT_BAD_INPUT
-    except Exception as exc:
-        if args.debug:
-            traceback.print_exc()
-        code = getattr(exc, "exit_code", None)
-        if isinstance(code, int):
-            print(f"error: {_one_line(exc)}", file=sys.stderr)
-            return code
-        print(
-            f"error: internal: {type(exc).__name__}: {_one_line(exc)} (run with --debug for the traceback)",
-            file=sys.stderr,
-        )
-        return EXIT_FAULT
-
+    return report_errors(args.command, lambda: handler(args), debug=args.debug)
 
 if __name__ == "__main__":
     sys.exit(main())

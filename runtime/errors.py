@@ -8,6 +8,9 @@ and what was found.
 
 from __future__ import annotations
 
+import sys
+import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 EXIT_OK = 0
@@ -48,3 +51,54 @@ def field_error(path: str | Path, field: str, expected: str, got: object) -> Con
     """Build the one-line error `<file>: <field>: expected X, got Y`."""
     msg = f"{path}: {field}: expected {expected}, got {got!r}"
     return ConfigError(msg)
+
+
+# Which extra provides a module, for the message when it is not installed.
+EXTRA_OF_MODULE = {
+    "torch": "train", "stable_baselines3": "train", "gymnasium": "train", "onnx": "train",
+    "cvxpy": "plan", "scipy": "plan",
+    "pybullet": "sil", "pybullet_data": "sil", "rosbags": "sil", "matplotlib": "sil",
+}
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def report_errors(command: str, action: Callable[[], int | None], *, debug: bool) -> int:
+    """Run a command's handler; turn what it raises into one line on stderr and an exit code.
+
+    Shared by the `vcrl` dispatcher and `python -m runtime` (which skips the
+    dispatcher's plugin discovery to keep the daemon's memory down).
+    """
+    try:
+        return int(action() or 0)
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except ModuleNotFoundError as exc:
+        if debug:
+            traceback.print_exc()
+        top = (exc.name or "").split(".")[0]
+        extra = EXTRA_OF_MODULE.get(top)
+        if extra is None:
+            print(f"error: internal: {_one_line(exc)} (run with --debug for the traceback)", file=sys.stderr)
+            return EXIT_FAULT
+        print(
+            f"error: vcrl {command} needs the '{extra}' extra, not installed here "
+            f"(no module {top!r}): pip install 'vcrl[{extra}]'",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    except Exception as exc:
+        if debug:
+            traceback.print_exc()
+        code = getattr(exc, "exit_code", None)
+        if isinstance(code, int):
+            print(f"error: {_one_line(exc)}", file=sys.stderr)
+            return code
+        print(
+            f"error: internal: {type(exc).__name__}: {_one_line(exc)} (run with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_FAULT

@@ -51,3 +51,14 @@ def test_invariant_to_a_rigid_motion_of_the_world() -> None:
         c * gx - s * gy + tx, s * gx + c * gy + ty, gpsi + rot,
     )
     assert np.allclose(base, moved, atol=1e-5)
+
+
+def test_scalar_path_agrees_with_the_array_path() -> None:
+    rng = np.random.default_rng(3)
+    state = rng.normal(size=(8, 5000)) * np.array([[20], [20], [4], [1], [1], [20], [20], [4]])
+    batched = observe(*state)
+    scalar = np.stack([observe(*(float(v) for v in state[:, i])) for i in range(state.shape[1])])
+    assert scalar.dtype == np.float32
+    # One float32 rounding apart at most: libm and numpy may differ in the last float64 bit.
+    assert np.allclose(scalar, batched, rtol=2e-7, atol=1e-7)
+    assert observe(1.0, 2.0, 0.5, 0.0, 0.0, 1.0, 2.0, 0.5)[4:6].tolist() == [0.0, 1.0]

@@ -1,0 +1,199 @@
+"""Subtasks, the task, and the paper's exact checks: composable, compatible with the task.
+
+A region is any object offering exact `contains(x, y, psi)`, `subset_of(other)` and
+`disjoint_from(other)` (the `Region` Protocol), so `runtime.regions.PoseRegion` plugs in
+without `hlm` importing `runtime`. When a region also exposes the disk-times-heading
+attributes (`cx, cy, radius, heading, half_width`), error messages carry witness poses:
+one in both regions, and one of the exit outside the entry.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+from hlm.errors import CompatibilityError, CompositionError
+
+Pose = tuple[float, float, float]
+
+
+class Region(Protocol):
+    """A set of poses (x, y, psi) with exact membership, inclusion and disjointness."""
+
+    def contains(self, x: float, y: float, psi: float) -> bool: ...
+
+    def subset_of(self, other: Any) -> bool: ...
+
+    def disjoint_from(self, other: Any) -> bool: ...
+
+
+@runtime_checkable
+class DiskHeadingRegion(Protocol):
+    """A disk of positions times a heading interval; only used to name witness poses in errors."""
+
+    cx: float
+    cy: float
+    radius: float
+    heading: float
+    half_width: float
+
+
+@dataclass(frozen=True)
+class Subtask:
+    """A subtask: run its policy from its entry region until it reaches its exit region."""
+
+    id: str
+    entry: Region
+    exit: Region
+    max_duration: float
+    """Longest the subtask may run before it counts as failed (s)."""
+
+
+@dataclass(frozen=True)
+class Task:
+    """Reach `target` from `initial` with probability at least 1 - delta."""
+
+    initial: Pose
+    target: Region
+    delta: float
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.delta <= 1.0:
+            msg = f"task.delta: expected a probability in [0, 1], got {self.delta!r}"
+            raise CompatibilityError(msg)
+
+    @property
+    def threshold(self) -> float:
+        return 1.0 - self.delta
+
+
+def _wrap(angle: float) -> float:
+    wrapped = math.fmod(angle + math.pi, 2.0 * math.pi)
+    if wrapped <= 0.0:
+        wrapped += 2.0 * math.pi
+    return wrapped - math.pi
+
+
+def _pose_text(pose: Pose) -> str:
+    # Full precision: a witness near a boundary must still be one once read back.
+    return f"({float(pose[0])!r}, {float(pose[1])!r}, {float(pose[2])!r})"
+
+
+def _common_pose(a: DiskHeadingRegion, b: DiskHeadingRegion) -> Pose:
+    """A pose in both regions, assuming they are not disjoint."""
+    dx, dy = b.cx - a.cx, b.cy - a.cy
+    distance = math.hypot(dx, dy)
+    # Along the segment between the centres, in the middle of the stretch both disks cover.
+    lo, hi = max(0.0, distance - b.radius), min(a.radius, distance)
+    t = 0.5 * (lo + hi)
+    ux, uy = (dx / distance, dy / distance) if distance > 0.0 else (1.0, 0.0)
+    wa, wb = min(a.half_width, math.pi), min(b.half_width, math.pi)
+    if wa >= math.pi:
+        psi = b.heading
+    elif wb >= math.pi:
+        psi = a.heading
+    else:
+        offset = _wrap(b.heading - a.heading)
+        psi = a.heading + 0.5 * (max(-wa, offset - wb) + min(wa, offset + wb))
+    return (a.cx + t * ux, a.cy + t * uy, _wrap(psi))
+
+
+def _pose_outside(a: DiskHeadingRegion, b: DiskHeadingRegion) -> Pose:
+    """A pose of `a` that is not in `b`, assuming `a` is not a subset of `b`.
+
+    It sits half the excess inside a's boundary, so rounding cannot push it out of `a`.
+    """
+    dx, dy = a.cx - b.cx, a.cy - b.cy
+    distance = math.hypot(dx, dy)
+    excess = distance + a.radius - b.radius
+    if excess > 0.0:
+        ux, uy = (dx / distance, dy / distance) if distance > 0.0 else (1.0, 0.0)
+        reach = max(0.0, a.radius - 0.5 * excess)
+        return (a.cx + reach * ux, a.cy + reach * uy, a.heading)
+    # The disk is inside: the heading interval sticks out. b's opposite heading if `a` has it,
+    # else towards the end of a's interval that is farther from b's centre heading.
+    opposite = _wrap(b.heading + math.pi)
+    if abs(_wrap(opposite - a.heading)) <= min(a.half_width, math.pi):
+        return (a.cx, a.cy, opposite)
+    offset = _wrap(a.heading - b.heading)
+    side = 1.0 if offset >= 0.0 else -1.0
+    turn = a.half_width - 0.5 * (abs(offset) + a.half_width - b.half_width)
+    return (a.cx, a.cy, _wrap(a.heading + side * turn))
+
+
+def overlap_witnesses(a: Region, b: Region) -> str:
+    """' (pose in both: ..., pose of the first outside the second: ...)', or '' without geometry.
+
+    Each witness is checked with `contains`, so a message never shows a wrong pose.
+    """
+    if not (isinstance(a, DiskHeadingRegion) and isinstance(b, DiskHeadingRegion)):
+        return ""
+    parts = []
+    both = _common_pose(a, b)
+    if a.contains(*both) and b.contains(*both):
+        parts.append(f"pose in both: {_pose_text(both)}")
+    outside = _pose_outside(a, b)
+    if a.contains(*outside) and not b.contains(*outside):
+        parts.append(f"pose of the first outside the second: {_pose_text(outside)}")
+    return f" ({'; '.join(parts)})" if parts else ""
+
+
+def _check_ids(subtasks: Sequence[Subtask]) -> None:
+    seen: set[str] = set()
+    for subtask in subtasks:
+        if subtask.id in seen:
+            msg = f"subtasks: duplicate subtask id {subtask.id!r}"
+            raise CompositionError(msg)
+        seen.add(subtask.id)
+
+
+def check_composable(subtasks: Sequence[Subtask]) -> None:
+    """Every exit region lies inside or is disjoint from every entry region (its own included).
+
+    Raises `CompositionError` naming both subtasks and the overlap found.
+    """
+    _check_ids(subtasks)
+    for first in subtasks:
+        for second in subtasks:
+            if first.exit.subset_of(second.entry) or first.exit.disjoint_from(second.entry):
+                continue
+            msg = (
+                f"subtasks are not composable: the exit region of {first.id!r} overlaps the entry region "
+                f"of {second.id!r} without lying inside it{overlap_witnesses(first.exit, second.entry)}"
+            )
+            raise CompositionError(msg)
+
+
+def same_region(a: Region, b: Region) -> bool:
+    return bool(a.subset_of(b) and b.subset_of(a))
+
+
+def check_compatible(subtasks: Sequence[Subtask], task: Task) -> None:
+    """The paper's three conditions: the initial pose is in some entry region, some exit region
+    equals the target, and every other exit region is disjoint from the target.
+
+    Raises `CompatibilityError` naming the subtask(s) and the target.
+    """
+    _check_ids(subtasks)
+    x, y, psi = task.initial
+    if task.target.contains(x, y, psi):
+        msg = f"task: the initial pose {_pose_text(task.initial)} already lies in the target region"
+        raise CompatibilityError(msg)
+    if not any(s.entry.contains(x, y, psi) for s in subtasks):
+        msg = f"task: the initial pose {_pose_text(task.initial)} lies in no subtask's entry region"
+        raise CompatibilityError(msg)
+    finishing = [s.id for s in subtasks if same_region(s.exit, task.target)]
+    if not finishing:
+        msg = "task: no subtask's exit region equals the target region (missing goal)"
+        raise CompatibilityError(msg)
+    for subtask in subtasks:
+        if subtask.id in finishing or subtask.exit.disjoint_from(task.target):
+            continue
+        msg = (
+            f"subtasks are not compatible with the task: the exit region of {subtask.id!r} overlaps the "
+            f"target region (the exit region of {finishing[0]!r}) without equalling it"
+            f"{overlap_witnesses(subtask.exit, task.target)}"
+        )
+        raise CompatibilityError(msg)

@@ -1,0 +1,10 @@
+"""`python -m runtime BUNDLE --connect URL ...`: the daemon, the same command as `vcrl run`."""
+
+from __future__ import annotations
+
+import sys
+
+from runtime.run_cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

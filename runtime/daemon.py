@@ -1,0 +1,421 @@
+"""The onboard daemon: bundle + MAVLink link + safety + state machine on the 80 Hz loop.
+
+`Daemon(config)` configures: it loads and verifies the bundle (every check before
+a single command), builds the mission, the safety monitor and the link, and
+refuses bad input with `ConfigError` (exit 2). `setup()` connects the link, opens
+the flight record and takes over SIGINT/SIGTERM. `run()` ticks until the mission
+ends, then commands zero velocity for `stop_burst` seconds, closes the record and
+returns the exit code: 0 goal reached, 1 mission failed, 3 fault, 128 + signal
+number when stopped by SIGINT/SIGTERM.
+
+Output: with a terminal on stdout, one live status line (state, subtask,
+distance and heading error, rate) and one line per event; otherwise (or with
+`json_log`) one JSON object per line: `event`, `notice`, a periodic `status` and
+a final `summary` (tick statistics included) that the SIL harness parses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import queue
+import resource
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
+
+from runtime.bundle import Bundle, load_bundle
+from runtime.errors import EXIT_FAULT, EXIT_JOB_FAILED, EXIT_OK, ConfigError
+from runtime.frames import IDENTITY, FrameTransform
+from runtime.link import LinkConfig, MavlinkLink, Profile, SiteAnchor, load_signing_key
+from runtime.loop import ControlTick, FixedRateLoop, TickRecorder, TickTimings, realtime, timed_policies
+from runtime.mission import Event, Mission, MissionConfig, MissionState, SiteCheck, TickOutput
+from runtime.safety import SafetyConfig, SafetyMonitor, StalePolicy
+from runtime.telemetry import Clock, MonotonicClock
+
+EXIT_OF_STATE = {MissionState.SUCCEEDED: EXIT_OK, MissionState.FAILED: EXIT_JOB_FAILED, MissionState.FAULT: EXIT_FAULT}
+STATUS_PERIOD_JSON = 1.0
+STATUS_PERIOD_TTY = 0.2
+# Before asking for a mode or arming, let the vehicle see our heartbeat and (PX4) setpoints
+# stream for a while: PX4 refuses OFFBOARD unless setpoints already flow.
+REQUEST_DELAY = 1.0
+REQUEST_PERIOD = 1.0
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    bundle: Path
+    connect: str
+    profile: Profile = Profile.ARDUPILOT
+    record: Path | None = None
+    frame_offset: FrameTransform | None = None
+    """Site-to-vehicle-local transform; None uses the bundle's geodetic anchor, or identity without one."""
+    signing_key: Path | None = None
+    arm: bool = False
+    set_mode: bool = False
+    system_id: int = 1
+    stale_after: float = 0.1
+    heartbeat_timeout: float = 1.5
+    on_stale: StalePolicy = StalePolicy.FAULT
+    max_wait: float = 60.0
+    json_log: bool = False
+    stop_burst: float = 0.5
+    """Seconds of zero commands after the mission ends."""
+    realtime_priority: int = 10
+    """SCHED_FIFO priority of the loop thread (0: normal scheduling)."""
+
+
+def build_mission(bundle: Bundle, timings: TickTimings, config: MissionConfig) -> Mission:
+    """The state machine of a verified bundle, with its policies timed into `timings`."""
+    mission = bundle.manifest.mission
+    site = SiteCheck(
+        mission.site.bounds,
+        ((obstacle.name, obstacle.vertices) for obstacle in mission.site.obstacles),
+        mission.footprint_radius,
+    )
+    return Mission(
+        bundle.manifest.hlm,
+        bundle.manifest.subtasks,
+        timed_policies(bundle.policies, timings),
+        site,
+        config,
+    )
+
+
+def placement(bundle: Bundle, frame_offset: FrameTransform | None) -> FrameTransform | SiteAnchor:
+    """--frame-offset when given, else the bundle's geodetic anchor, else identity."""
+    if frame_offset is not None:
+        return frame_offset
+    anchor = bundle.manifest.mission.site.anchor
+    if anchor is not None:
+        return SiteAnchor(anchor.latitude, anchor.longitude, anchor.rotation)
+    return IDENTITY
+
+
+class LogWriter:
+    """Lines to a stream from a background thread, so a slow or stalled reader of stdout (a full
+    pipe) never blocks the control loop; lines beyond `capacity` waiting are dropped and counted."""
+
+    def __init__(self, stream: IO[str], capacity: int = 1024) -> None:
+        self.stream = stream
+        self.dropped = 0
+        self._lines: queue.Queue[str | None] = queue.Queue(maxsize=capacity)
+        self._thread = threading.Thread(target=self._run, name="daemon-log", daemon=True)
+        self._thread.start()
+
+    def write(self, text: str) -> None:
+        try:
+            self._lines.put_nowait(text)
+        except queue.Full:
+            self.dropped += 1
+
+    def _run(self) -> None:
+        while (text := self._lines.get()) is not None:
+            self.stream.write(text)
+            if self._lines.empty():
+                self.stream.flush()
+        self.stream.flush()
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Write what is queued (waiting at most `timeout` s for the reader), then stop."""
+        with contextlib.suppress(queue.Full):
+            self._lines.put(None, timeout=timeout)
+        self._thread.join(timeout)
+
+
+class Daemon:
+    def __init__(self, config: DaemonConfig, out: IO[str] | None = None, clock: Clock | None = None) -> None:
+        self.config = config
+        self.clock = clock or MonotonicClock()
+        self.started = self.clock.now()
+        self.out = out or sys.stdout
+        self.tty = self.out.isatty() and not config.json_log
+        if not 0 <= config.realtime_priority <= 99:
+            msg = f"--rt-priority: expected 0..99, got {config.realtime_priority}"
+            raise ConfigError(msg)
+        for name in ("stale_after", "heartbeat_timeout", "max_wait", "stop_burst"):
+            value = getattr(config, name)
+            if not (math.isfinite(value) and value > 0.0):
+                msg = f"DaemonConfig.{name}: expected a finite number > 0, got {value!r}"
+                raise ConfigError(msg)
+        key = load_signing_key(config.signing_key) if config.signing_key is not None else None
+        self.bundle = load_bundle(config.bundle)
+        self.timings = TickTimings()
+        self.mission = build_mission(
+            self.bundle, self.timings, MissionConfig(on_stale=config.on_stale, max_wait=config.max_wait)
+        )
+        self.safety = SafetyMonitor(
+            SafetyConfig(
+                expected_mode=config.profile.expected_mode,
+                stale_after=config.stale_after,
+                heartbeat_timeout=config.heartbeat_timeout,
+            )
+        )
+        self.link = MavlinkLink(
+            LinkConfig(
+                url=config.connect,
+                profile=config.profile,
+                system_id=config.system_id,
+                signing_key=key,
+                placement=placement(self.bundle, config.frame_offset),
+                telemetry_hz=min(self.bundle.control_hz, 40.0),
+            ),
+            self.clock,
+        )
+        self.loop = FixedRateLoop(self.bundle.control_hz, self.clock, idle=self.link.wait)
+        self.recorder: Any = None
+        self.control: ControlTick | None = None
+        self._signal: int | None = None
+        self._connected = False
+        self._record: dict[str, object] | None = None
+        self._error: str | None = None
+        self._previous_handlers: dict[int, Callable[[int, FrameType | None], Any] | int | None] = {}
+        self._last_status = -math.inf
+        self._last_request = -math.inf
+        self._vehicle_seen: float | None = None
+        self._last_event: Event | None = None
+        self._status_width = 0
+        self._rate_mark = (0, self.started)
+        self.log = LogWriter(self.out)
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    def setup(self) -> None:
+        """Connect, open the record, take over SIGINT/SIGTERM."""
+        recorder: TickRecorder | None = None
+        try:
+            if self.config.record is not None:
+                from runtime.record import FlightRecorder
+
+                self.recorder = FlightRecorder(self.config.record)
+                self.recorder.open()
+                recorder = self.recorder
+            self.link.open()
+        except BaseException:
+            self.close()
+            raise
+        self._connected = True
+        self.control = ControlTick(self.mission, self.safety, self.link, self.link, self.timings, recorder)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
+        where = self.link.config.placement
+        self._emit_notice(self.clock.now(), "placement", _describe_placement(where))
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        del frame
+        self._signal = signum
+
+    def run(self) -> int:
+        """Tick until the mission ends and the zero-command burst is over; return the exit code."""
+        control = self.control
+        if control is None:
+            msg = "Daemon.run: call setup() first"
+            raise RuntimeError(msg)
+        try:
+            with realtime(self.config.realtime_priority) as scheduling:
+                self._emit_notice(self.clock.now(), "scheduling", scheduling)
+                self._tick_until_done(control)
+        except Exception as exc:
+            self._error = f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self.close()
+            self._summary(self.clock.now())
+            self.log.close()
+        return self.exit_code()
+
+    def _tick_until_done(self, control: ControlTick) -> None:
+        stop_at: float | None = None
+        self.loop.start()
+        while True:
+            tick = self.loop.wait()
+            self.link.poll()
+            now = self.clock.now()
+            self.link.service(now)
+            if self._signal is not None and not self.mission.state.terminal:
+                out = control.abort(now, f"{signal.Signals(self._signal).name} received: stopping", tick)
+            else:
+                out = control(now, tick)
+            self._requests(now, out)
+            self._report(now, out)
+            if out.state.terminal:
+                if stop_at is None:
+                    stop_at = now + self.config.stop_burst
+                elif now >= stop_at:
+                    return
+
+    def close(self) -> None:
+        """Zero command (best effort), restore signal handlers, close the record and the link."""
+        if self._connected:
+            # A TCP or serial link may already be gone; the autopilot's own timeout then applies.
+            with contextlib.suppress(OSError):
+                self.link.stop(self.clock.now())
+            self._connected = False
+        for signum, handler in self._previous_handlers.items():
+            signal.signal(signum, handler)
+        self._previous_handlers.clear()
+        if self.recorder is not None:
+            closed = self.recorder.close()
+            self._record = {"path": str(closed.path), "written": dict(closed.written), "dropped": closed.dropped,
+                            "error": closed.error}
+            self.recorder = None
+        self.link.close()
+
+    def exit_code(self) -> int:
+        state = self.mission.state
+        if state is MissionState.ABORTED:
+            return 128 + (self._signal or signal.SIGTERM)
+        return EXIT_OF_STATE.get(state, EXIT_FAULT)
+
+    # -- vehicle requests (only when told) --------------------------------------------------
+
+    def _requests(self, now: float, out: TickOutput) -> None:
+        """--set-mode / --arm before the mission started; never once it has (the operator may take over)."""
+        if not (self.config.set_mode or self.config.arm) or self.mission.subtask is not None:
+            return
+        vehicle = self.link.vehicle()
+        if vehicle is None or out.state is not MissionState.WAITING_FOR_VEHICLE:
+            return
+        if self._vehicle_seen is None:
+            self._vehicle_seen = now
+        if now - self._vehicle_seen < REQUEST_DELAY or now - self._last_request < REQUEST_PERIOD:
+            return
+        self._last_request = now
+        if self.config.set_mode and vehicle.mode != self.config.profile.expected_mode:
+            self.link.request_mode()
+            self._emit_notice(now, "request", f"mode {self.config.profile.expected_mode} (vehicle in {vehicle.mode})")
+        if self.config.arm and not vehicle.armed:
+            self.link.request_arm()
+            self._emit_notice(now, "request", "arm")
+
+    # -- output -----------------------------------------------------------------------------
+
+    def _report(self, now: float, out: TickOutput) -> None:
+        while self.link.notices:
+            notice = self.link.notices.popleft()
+            self._emit_notice(notice.stamp, notice.kind, notice.text)
+        for event in out.events:
+            self._last_event = event
+            self._emit({"type": "event", **event.as_dict()}, _event_line(event))
+        period = STATUS_PERIOD_TTY if self.tty else STATUS_PERIOD_JSON
+        if now - self._last_status >= period:
+            self._last_status = now
+            self._status(now, out)
+
+    def _status(self, now: float, out: TickOutput) -> None:
+        if self.tty:
+            distance = "-" if out.distance is None else f"{out.distance:6.2f} m"
+            heading = "-" if out.heading_error is None else f"{out.heading_error:+5.2f} rad"
+            line = (
+                f"{out.state.value:<19} {out.subtask or '-':<8} {distance} {heading} "
+                f"| {self._rate(now):5.1f} Hz late {self.loop.late} missed {self.loop.missed}"
+            )
+            self._status_width = max(self._status_width, len(line))
+            self.log.write("\r" + line.ljust(self._status_width))
+            return
+        self._write_json(
+            {
+                "type": "status",
+                "stamp": now,
+                "state": out.state.value,
+                "subtask": out.subtask,
+                "distance": out.distance,
+                "heading_error": out.heading_error,
+                "rate_hz": self._rate(now),
+                "ticks": self.loop.ticks,
+                "late": self.loop.late,
+                "missed": self.loop.missed,
+            }
+        )
+
+    def _rate(self, now: float) -> float:
+        """Tick rate since the previous status."""
+        ticks, then = self._rate_mark
+        self._rate_mark = (self.loop.ticks, now)
+        return (self.loop.ticks - ticks) / (now - then) if now > then else 0.0
+
+    def _emit_notice(self, stamp: float, kind: str, text: str) -> None:
+        if self.recorder is not None:
+            # In the record's event shape: no state change, the kind as the reason.
+            self.recorder.event(stamp, {"from": None, "to": None, "subtask": self.mission.subtask, "reason": kind, "detail": text})
+        self._emit({"type": "notice", "stamp": stamp, "kind": kind, "text": text}, f"[{kind}] {text}")
+
+    def _emit(self, record: dict[str, object], line: str) -> None:
+        if self.tty:
+            self.log.write("\r" + line.ljust(self._status_width) + "\n")
+        else:
+            self._write_json(record)
+
+    def _write_json(self, record: dict[str, object]) -> None:
+        self.log.write(json.dumps(_finite(record), default=str, allow_nan=False) + "\n")
+
+    def summary(self, now: float) -> dict[str, object]:
+        control = self.control
+        first = None if control is None or control.first_command is None else control.first_command - self.started
+        last = self._last_event
+        return {
+            "type": "summary",
+            "state": self.mission.state.value,
+            "exit_code": self.exit_code(),
+            "reason": self.mission.result_reason,
+            "detail": "" if last is None else last.detail,
+            "subtask": self.mission.subtask,
+            "outcomes": [outcome._asdict() for outcome in self.mission.outcomes],
+            "duration_s": now - self.started,
+            "first_motion_command_s": first,
+            "loop": self.loop.stats(),
+            "timings": self.timings.as_dict(),
+            "link": self.link.stats(),
+            "record": self._record,
+            "error": self._error,
+            "log_dropped": self.log.dropped,
+            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        }
+
+    def _summary(self, now: float) -> None:
+        summary = self.summary(now)
+        if self.tty:
+            loop = self.loop.stats()
+            wake = loop["wake_error_us"]
+            assert isinstance(wake, dict)
+            self.log.write(
+                f"\r{'':<{self._status_width}}\r{summary['state']} ({summary['reason']}): {summary['detail']}\n"
+                f"ticks {loop['ticks']} late {loop['late']} missed {loop['missed']} overruns {loop['overruns']}, "
+                f"wake error p99 {wake['p99']:.0f} us\n"
+            )
+        else:
+            self._write_json(summary)
+
+
+def _finite(value: object) -> object:
+    """The same JSON tree with NaN and infinities as null (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: _finite(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(item) for item in value]
+    return value
+
+
+def _event_line(event: Event) -> str:
+    subtask = f" [{event.subtask}]" if event.subtask else ""
+    return f"{event.source_state.value} -> {event.target_state.value}{subtask}: {event.reason}: {event.detail}"
+
+
+def _describe_placement(where: FrameTransform | SiteAnchor) -> str:
+    if isinstance(where, SiteAnchor):
+        return (
+            f"site anchored at {where.latitude:.7f}, {where.longitude:.7f}, rotation {where.rotation:.4f} rad "
+            "(waiting for GPS_GLOBAL_ORIGIN)"
+        )
+    if where == IDENTITY:
+        return "site frame = the autopilot's local frame (no --frame-offset, no anchor in the bundle)"
+    return f"site origin at E {where.x:g} m, N {where.y:g} m of the local origin, rotated {where.yaw:g} rad"
+

@@ -1,0 +1,578 @@
+"""The flight record: a ROS 2 bag (MCAP storage) written by a background thread.
+
+A record is a rosbag2 directory `PATH/` holding `PATH.mcap` and, once closed,
+`metadata.yaml`; it opens in Foxglove, PlotJuggler and `ros2 bag`. It is written
+with `rosbags` (imported only when a record is opened or read, so the daemon
+without `--record` never loads it). Stamps passed in are seconds on the loop's
+clock (wall-clock aligned, `runtime.telemetry`); the bag stores int nanoseconds.
+
+Topics, and exactly what each message holds:
+
+- `/odom` (nav_msgs/msg/Odometry): one per telemetry sample. Bag time and
+  `header.stamp` = the sample's receive time; `header.frame_id` "site",
+  `child_frame_id` "base_link"; `pose.pose.position` (x, y, 0) in the site frame;
+  `pose.pose.orientation` the yaw psi as a quaternion (0, 0, sin psi/2, cos psi/2);
+  `twist.twist.linear.x` = v, `twist.twist.angular.z` = omega; covariances zero.
+- `/cmd_vel` (geometry_msgs/msg/Twist): one per tick, the command sent (zero
+  when stopped): `linear.x` = v (m/s), `angular.z` = omega (rad/s).
+- `/vcrl/events` (std_msgs/msg/String): JSON object per event (state machine
+  transitions, safety actions, notices). The fields are the caller's, which the
+  daemon fills as `EVENT_FIELDS` says, with `stamp` replaced by the bag time (int ns).
+  The recorder adds one event itself when it closes: `{"stamp", "from": null,
+  "to": null, "subtask": null, "reason": "record_closed", "detail": {"dropped": N,
+  "written": {topic: count}}}`.
+- `/vcrl/diagnostics` (std_msgs/msg/String): JSON object per tick with the
+  caller's fields (`DIAGNOSTICS_FIELDS` lists what the daemon writes), `stamp`
+  replaced by the bag time (int ns) and `record_dropped` added: the number of
+  messages this recorder had dropped when the call was made (queue full), so a
+  gap is visible where it happened, not only at the end.
+
+Numpy arrays among the values are copied to lists when the call is made (so a
+reused buffer cannot change what gets written); other values should be JSON-able
+(anything else is written as `str(value)`). Non-finite floats are kept, as the
+tokens NaN / Infinity / -Infinity (Python's `json` reads them back): the value
+that caused a fault is exactly what a record must show.
+
+Never blocking the loop: the calls append to a bounded queue and return; when
+the queue is full the newest message is dropped and counted. The writer thread
+closes an MCAP chunk and flushes it to disk (fsync) every `flush_interval`
+seconds. A killed process therefore leaves a valid MCAP prefix (everything up to
+the last flushed chunk) but no footer and no `metadata.yaml`; `recover(path)`
+rebuilds a complete bag from the readable chunks and reports how many messages
+survived and how many bytes of an unfinished chunk were discarded. Nothing is
+skipped silently: the report says what was cut, and `read_record` refuses an
+unrecovered record instead of reading part of it.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import math
+import os
+import shutil
+import struct
+import threading
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple
+
+import numpy as np
+
+from runtime.errors import ConfigError
+
+if TYPE_CHECKING:
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.storage_mcap import McapWriter
+    from rosbags.typesys.store import Typestore
+
+ODOM_TOPIC = "/odom"
+CMD_TOPIC = "/cmd_vel"
+EVENTS_TOPIC = "/vcrl/events"
+DIAGNOSTICS_TOPIC = "/vcrl/diagnostics"
+ODOM_TYPE = "nav_msgs/msg/Odometry"
+TWIST_TYPE = "geometry_msgs/msg/Twist"
+STRING_TYPE = "std_msgs/msg/String"
+TOPICS = {ODOM_TOPIC: ODOM_TYPE, CMD_TOPIC: TWIST_TYPE, EVENTS_TOPIC: STRING_TYPE, DIAGNOSTICS_TOPIC: STRING_TYPE}
+SITE_FRAME = "site"
+BODY_FRAME = "base_link"
+
+EVENT_FIELDS = ("stamp", "from", "to", "subtask", "reason", "detail")
+"""An event: bag time (int ns), state before and after (or null), active subtask, a reason code, detail."""
+DIAGNOSTICS_FIELDS = (
+    "stamp", "tick", "lateness", "obs_age", "inference_us", "send_us", "state", "subtask", "obs", "command",
+    "record_dropped",
+)
+"""A tick: bag time (int ns), tick index, wake lateness past the deadline (s), observation age (s),
+inference and send times (us), state, subtask (or null), observation (8 floats or null), command
+[v, omega], and the recorder's drop count."""
+RECORD_CLOSED = "record_closed"
+
+BAG_VERSION: Literal[8] = 8
+"""rosbag2 metadata version: rosbags writes 8 or 9; the older one suits older ROS 2 tools."""
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _stamp_ns(stamp: float) -> int:
+    return round(stamp * 1e9)
+
+
+def _typestore() -> Typestore:
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _jsonable(values: Mapping[str, object]) -> dict[str, object]:
+    payload = dict(values)
+    for key, value in payload.items():
+        if isinstance(value, np.ndarray):
+            payload[key] = value.tolist()
+    return payload
+
+
+class _Message(NamedTuple):
+    topic: str
+    stamp: int
+    payload: Any
+
+
+@dataclass(frozen=True)
+class RecordSummary:
+    """What `FlightRecorder.close` wrote."""
+
+    path: Path
+    written: Mapping[str, int]
+    """Topic -> messages written."""
+    dropped: int
+    """Messages dropped because the queue was full (or after a write error)."""
+    error: str | None
+    """The write error that stopped the record early, if any (the file is then recoverable)."""
+
+
+class FlightRecorder:
+    """Write a flight record from a background thread; the record calls never block.
+
+    Use as a context manager or `open()` ... `close()`. Calls before `open()`
+    raise; calls after `close()` are ignored.
+    """
+
+    def __init__(self, path: str | Path, queue_size: int = 4096, flush_interval: float = 1.0) -> None:
+        if queue_size < 1:
+            msg = f"FlightRecorder: queue_size: expected >= 1, got {queue_size}"
+            raise ValueError(msg)
+        self.path = Path(path)
+        self.queue_size = queue_size
+        self.flush_interval = flush_interval
+        # A deque with a length check: appending is one atomic operation, no lock on the loop's path.
+        self._queue: collections.deque[_Message] = collections.deque()
+        self._dropped = 0
+        self._flushed = 0
+        self._wake = threading.Event()
+        self._closing = False
+        self._accepting = False
+        self._thread: threading.Thread | None = None
+        self._summary: RecordSummary | None = None
+        self._opened = False
+
+    # --- the loop's side -----------------------------------------------------------------
+
+    @property
+    def dropped(self) -> int:
+        """Messages dropped so far."""
+        return self._dropped
+
+    @property
+    def flushed(self) -> int:
+        """Messages durably on disk (in closed, fsynced chunks) so far."""
+        return self._flushed
+
+    def _put(self, message: _Message) -> None:
+        if not self._accepting:
+            if not self._opened:
+                msg = f"{self.path}: the flight record is not open"
+                raise RuntimeError(msg)
+            return
+        if len(self._queue) >= self.queue_size:
+            self._dropped += 1
+            return
+        self._queue.append(message)
+
+    def odom(self, stamp: float, x: float, y: float, psi: float, v: float, omega: float) -> None:
+        """A telemetry sample (site frame, psi CCW from east) received at `stamp` (s)."""
+        self._put(_Message(ODOM_TOPIC, _stamp_ns(stamp), (float(x), float(y), float(psi), float(v), float(omega))))
+
+    def command(self, stamp: float, v: float, omega: float) -> None:
+        """The command sent at `stamp` (s)."""
+        self._put(_Message(CMD_TOPIC, _stamp_ns(stamp), (float(v), float(omega))))
+
+    def event(self, stamp: float, event: Mapping[str, object]) -> None:
+        """An event (fields as `EVENT_FIELDS`); `stamp` (s) becomes its bag time."""
+        self._put(_Message(EVENTS_TOPIC, _stamp_ns(stamp), _jsonable(event)))
+
+    def diagnostics(self, stamp: float, values: Mapping[str, object]) -> None:
+        """One tick's diagnostics (fields as `DIAGNOSTICS_FIELDS`); `stamp` (s) becomes its bag time."""
+        payload = _jsonable(values)
+        payload["record_dropped"] = self._dropped
+        self._put(_Message(DIAGNOSTICS_TOPIC, _stamp_ns(stamp), payload))
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    def open(self) -> FlightRecorder:
+        """Create the bag (the path must not exist) and start the writer thread."""
+        if self._opened:
+            msg = f"{self.path}: the flight record is already open"
+            raise RuntimeError(msg)
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2.storage_mcap import McapWriter
+
+        if self.path.exists():
+            msg = f"{self.path}: flight record: expected a path that does not exist yet, got an existing one"
+            raise ConfigError(msg)
+        if not self.path.parent.is_dir():
+            msg = f"{self.path}: flight record: expected an existing parent directory, got {self.path.parent}"
+            raise ConfigError(msg)
+        writer = Writer(self.path, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+        try:
+            writer.open()
+        except OSError as exc:
+            msg = f"{self.path}: flight record: cannot create it: {exc.strerror or exc}"
+            raise ConfigError(msg) from exc
+        storage = writer.storage
+        if not isinstance(storage, McapWriter):  # the periodic flush relies on its chunks
+            msg = "rosbags: expected the MCAP storage writer"
+            raise ConfigError(msg)
+        typestore = _typestore()
+        connections = {topic: writer.add_connection(topic, msgtype, typestore=typestore)
+                       for topic, msgtype in TOPICS.items()}
+        self._opened = True
+        self._accepting = True
+        self._thread = threading.Thread(
+            target=self._write_loop, args=(writer, storage, connections, typestore), name="flight-record", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def close(self) -> RecordSummary:
+        """Stop accepting, write everything queued and the closing event, finish the bag. Idempotent."""
+        if self._summary is not None:
+            return self._summary
+        if self._thread is None:
+            msg = f"{self.path}: the flight record was never opened"
+            raise RuntimeError(msg)
+        self._accepting = False
+        self._closing = True
+        self._wake.set()
+        self._thread.join()
+        assert self._summary is not None
+        return self._summary
+
+    def __enter__(self) -> FlightRecorder:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- the writer thread -------------------------------------------------------------------
+
+    def _write_loop(
+        self, writer: Writer, storage: McapWriter, connections: Mapping[str, Any], typestore: Typestore
+    ) -> None:
+        encode = _Encoder(typestore)
+        written = dict.fromkeys(TOPICS, 0)
+        pending = 0
+        error: str | None = None
+        next_flush = time.monotonic() + self.flush_interval
+        try:
+            while True:
+                closing = self._closing  # read before draining, so nothing queued before close is missed
+                while self._queue:
+                    message = self._queue.popleft()
+                    writer.write(connections[message.topic], message.stamp, encode(message))
+                    written[message.topic] += 1
+                    pending += 1
+                    # Hand the GIL back after each message: the 80 Hz loop waking up mid-burst
+                    # then waits for one message's encoding (~20 us), not for the whole burst.
+                    time.sleep(0)
+                if closing:
+                    break
+                if time.monotonic() >= next_flush:
+                    _flush_chunk(storage)
+                    self._flushed += pending
+                    pending = 0
+                    next_flush = time.monotonic() + self.flush_interval
+                self._wake.wait(min(0.02, self.flush_interval))
+                self._wake.clear()
+            last = writer.max_timestamp or time.time_ns()
+            closing_event = {"from": None, "to": None, "subtask": None, "reason": RECORD_CLOSED,
+                             "detail": {"dropped": self._dropped, "written": dict(written)}}
+            writer.write(connections[EVENTS_TOPIC], last, encode(_Message(EVENTS_TOPIC, last, closing_event)))
+            written[EVENTS_TOPIC] += 1
+            writer.close()
+            self._flushed += pending + 1
+            # A call racing close() (past the open check, appended after the last drain) is counted.
+            self._dropped += len(self._queue)
+        except Exception as exc:  # disk full, bad value: stop recording, never the mission
+            error = f"{type(exc).__name__}: {exc}"
+            self._accepting = False
+            self._dropped += len(self._queue)
+            self._queue.clear()
+            with contextlib.suppress(Exception):
+                writer.abort()
+        self._summary = RecordSummary(self.path, written, self._dropped, error)
+
+
+def _flush_chunk(storage: McapWriter) -> None:
+    """Close the MCAP chunk being built and push it to disk, so a kill keeps it."""
+    if not storage.chunk.msgs:
+        return
+    storage.close_chunk()
+    storage.bio.flush()
+    os.fsync(storage.bio.fileno())
+
+
+class _Encoder:
+    """CDR bytes of a queued message."""
+
+    def __init__(self, typestore: Typestore) -> None:
+        self.store = typestore
+        t = typestore.types
+        self.odometry, self.header, self.time = t[ODOM_TYPE], t["std_msgs/msg/Header"], t["builtin_interfaces/msg/Time"]
+        self.pose_cov, self.pose = t["geometry_msgs/msg/PoseWithCovariance"], t["geometry_msgs/msg/Pose"]
+        self.point, self.quaternion = t["geometry_msgs/msg/Point"], t["geometry_msgs/msg/Quaternion"]
+        self.twist_cov, self.twist = t["geometry_msgs/msg/TwistWithCovariance"], t[TWIST_TYPE]
+        self.vector, self.string = t["geometry_msgs/msg/Vector3"], t[STRING_TYPE]
+        self.covariance = np.zeros(36, dtype=np.float64)
+
+    def _twist(self, v: float, omega: float) -> Any:
+        return self.twist(linear=self.vector(x=v, y=0.0, z=0.0), angular=self.vector(x=0.0, y=0.0, z=omega))
+
+    def __call__(self, message: _Message) -> bytes:
+        if message.topic == ODOM_TOPIC:
+            x, y, psi, v, omega = message.payload
+            sec, nanosec = divmod(message.stamp, 1_000_000_000)
+            msg = self.odometry(
+                header=self.header(stamp=self.time(sec=sec, nanosec=nanosec), frame_id=SITE_FRAME),
+                child_frame_id=BODY_FRAME,
+                pose=self.pose_cov(
+                    pose=self.pose(
+                        position=self.point(x=x, y=y, z=0.0),
+                        orientation=self.quaternion(x=0.0, y=0.0, z=math.sin(psi / 2.0), w=math.cos(psi / 2.0)),
+                    ),
+                    covariance=self.covariance,
+                ),
+                twist=self.twist_cov(twist=self._twist(v, omega), covariance=self.covariance),
+            )
+            return bytes(self.store.serialize_cdr(msg, ODOM_TYPE))
+        if message.topic == CMD_TOPIC:
+            return bytes(self.store.serialize_cdr(self._twist(*message.payload), TWIST_TYPE))
+        fields = {**message.payload, "stamp": message.stamp}
+        text = json.dumps(fields, allow_nan=True, separators=(",", ":"), default=str)
+        return bytes(self.store.serialize_cdr(self.string(data=text), STRING_TYPE))
+
+
+# --- reading -----------------------------------------------------------------------------------
+
+
+class OdomSample(NamedTuple):
+    stamp: int
+    """header.stamp (ns)."""
+    x: float
+    y: float
+    psi: float
+    """Yaw recovered from the quaternion (equal to what was written to within 1e-15 rad)."""
+    v: float
+    omega: float
+
+
+class CommandSample(NamedTuple):
+    stamp: int
+    """Bag time (ns)."""
+    v: float
+    omega: float
+
+
+@dataclass(frozen=True)
+class FlightRecord:
+    """A record read back, each topic in bag-time order."""
+
+    path: Path
+    odom: list[OdomSample] = field(default_factory=list)
+    commands: list[CommandSample] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    diagnostics: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def dropped(self) -> int | None:
+        """Messages the recorder dropped: from its closing event, else the last diagnostics; None if neither."""
+        for event in reversed(self.events):
+            if event.get("reason") == RECORD_CLOSED:
+                return int(event["detail"]["dropped"])
+        if self.diagnostics:
+            return int(self.diagnostics[-1]["record_dropped"])
+        return None
+
+
+def _mcap_file(path: Path) -> Path:
+    files = sorted(path.glob("*.mcap")) if path.is_dir() else []
+    if len(files) != 1:
+        msg = f"{path}: flight record: expected a rosbag2 directory with one .mcap file, got {[f.name for f in files]}"
+        raise ConfigError(msg)
+    return files[0]
+
+
+def read_record(path: str | Path) -> FlightRecord:
+    """Read a closed (or recovered) flight record back into lists."""
+    from rosbags.rosbag2 import Reader
+
+    path = Path(path)
+    _mcap_file(path)
+    if not (path / "metadata.yaml").is_file():
+        msg = f"{path}: metadata.yaml: expected a closed record, got none (killed while recording? run recover())"
+        raise ConfigError(msg)
+    store = _typestore()
+    record = FlightRecord(path)
+    with Reader(path) as reader:
+        for connection, stamp, raw in reader.messages():
+            topic = connection.topic
+            if topic == ODOM_TOPIC:
+                m: Any = store.deserialize_cdr(raw, ODOM_TYPE)
+                q, twist = m.pose.pose.orientation, m.twist.twist
+                header_ns = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+                psi = 2.0 * math.atan2(q.z, q.w)
+                psi = psi - 2.0 * math.pi if psi > math.pi else psi
+                record.odom.append(
+                    OdomSample(header_ns, m.pose.pose.position.x, m.pose.pose.position.y, psi, twist.linear.x,
+                               twist.angular.z)
+                )
+            elif topic == CMD_TOPIC:
+                t: Any = store.deserialize_cdr(raw, TWIST_TYPE)
+                record.commands.append(CommandSample(stamp, t.linear.x, t.angular.z))
+            elif topic in (EVENTS_TOPIC, DIAGNOSTICS_TOPIC):
+                text: Any = store.deserialize_cdr(raw, STRING_TYPE)
+                values = json.loads(text.data)
+                (record.events if topic == EVENTS_TOPIC else record.diagnostics).append(values)
+    return record
+
+
+# --- recovering a killed record ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RecoveryReport:
+    path: Path
+    already_complete: bool
+    """The record was closed properly; nothing was changed."""
+    messages: Mapping[str, int]
+    """Topic -> messages readable (and now in the rebuilt bag)."""
+    discarded_bytes: int
+    """Bytes after the last complete MCAP record (an unfinished chunk), cut off."""
+
+    @property
+    def total(self) -> int:
+        return sum(self.messages.values())
+
+
+class _Scanned(NamedTuple):
+    schemas: dict[int, tuple[str, str, str]]
+    """id -> (name, encoding, data)."""
+    channels: dict[int, tuple[str, int, str]]
+    """id -> (topic, schema id, message encoding)."""
+    messages: list[tuple[int, int, bytes]]
+    """(channel id, log time ns, data) in file order."""
+    valid_end: int
+    """Offset just after the last complete record."""
+
+
+def _records(data: bytes | memoryview, start: int, end: int) -> Iterator[tuple[int, int, int]]:
+    """(opcode, body start, body end = record end) of each complete record in data[start:end]."""
+    offset = start
+    while offset + 9 <= end:
+        opcode = data[offset]
+        (length,) = struct.unpack_from("<Q", data, offset + 1)
+        body = offset + 9
+        if body + length > end:
+            return
+        yield opcode, body, body + length
+        offset = body + length
+
+
+def _string(data: bytes | memoryview, offset: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", data, offset)
+    return bytes(data[offset + 4 : offset + 4 + n]).decode("utf-8"), offset + 4 + n
+
+
+def _parse_inner(data: bytes | memoryview, opcode: int, body: int, end: int, scanned: _Scanned) -> None:
+    if opcode == 0x03:  # Schema: id u16, name, encoding, data (u32-prefixed)
+        (sid,) = struct.unpack_from("<H", data, body)
+        name, o = _string(data, body + 2)
+        encoding, o = _string(data, o)
+        (n,) = struct.unpack_from("<I", data, o)
+        scanned.schemas[sid] = (name, encoding, bytes(data[o + 4 : o + 4 + n]).decode("utf-8"))
+    elif opcode == 0x04:  # Channel: id u16, schema id u16, topic, message encoding, metadata
+        cid, sid = struct.unpack_from("<HH", data, body)
+        topic, o = _string(data, body + 4)
+        encoding, _ = _string(data, o)
+        scanned.channels[cid] = (topic, sid, encoding)
+    elif opcode == 0x05:  # Message: channel u16, sequence u32, log time u64, publish time u64, data
+        cid, _, log_time = struct.unpack_from("<HIQ", data, body)
+        scanned.messages.append((cid, log_time, bytes(data[body + 22 : end])))
+
+
+def _scan(mcap: Path) -> _Scanned:
+    data = memoryview(mcap.read_bytes())
+    if bytes(data[:8]) != _MCAP_MAGIC:
+        msg = f"{mcap}: expected an MCAP file (magic), got {bytes(data[:8])!r}"
+        raise ConfigError(msg)
+    scanned = _Scanned({}, {}, [], 8)
+    valid_end = 8
+    for opcode, body, record_end in _records(data, 8, len(data)):
+        if opcode == 0x06:  # Chunk: start, end, uncompressed size, crc, compression, records length, records
+            _, _, size, crc = struct.unpack_from("<QQQI", data, body)
+            compression, o = _string(data, body + 28)
+            (n,) = struct.unpack_from("<Q", data, o)
+            records = data[o + 8 : o + 8 + n]
+            if compression or len(records) != size or o + 8 + n > record_end:
+                break  # not a chunk this recorder writes: stop at the last one that was
+            if crc and _crc32(records) != crc:
+                break
+            for inner in _records(records, 0, len(records)):
+                _parse_inner(records, inner[0], inner[1], inner[2], scanned)
+        elif opcode in (0x02, 0x0F):  # Footer / DataEnd: the rest is the summary
+            valid_end = record_end
+            break
+        else:
+            _parse_inner(data, opcode, body, record_end, scanned)
+        valid_end = record_end
+    return scanned._replace(valid_end=valid_end)
+
+
+def _crc32(data: memoryview) -> int:
+    import zlib
+
+    return zlib.crc32(data) & 0xFFFFFFFF
+
+
+def recover(path: str | Path) -> RecoveryReport:
+    """Make a killed record readable: rebuild the bag from its complete chunks; report what survived.
+
+    A record that was closed properly is left alone (`already_complete`). The
+    rebuilt MCAP replaces the damaged one atomically, then `metadata.yaml` is
+    put in place, so running `recover` again after an interruption is safe.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    path = Path(path)
+    mcap = _mcap_file(path)
+    scanned = _scan(mcap)
+    size = mcap.stat().st_size
+    counts = dict.fromkeys(TOPICS, 0)
+    for cid, _, _ in scanned.messages:
+        topic = scanned.channels[cid][0] if cid in scanned.channels else f"<channel {cid}>"
+        counts[topic] = counts.get(topic, 0) + 1
+    if (path / "metadata.yaml").is_file():
+        return RecoveryReport(path, True, counts, 0)
+
+    staging = path.with_name(path.name + ".recovering")
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir()
+    rebuilt_dir = staging / path.name
+    store = _typestore()
+    writer = Writer(rebuilt_dir, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    connections = {}
+    for cid, (topic, sid, encoding) in sorted(scanned.channels.items()):
+        msgtype = scanned.schemas[sid][0]
+        connections[cid] = writer.add_connection(topic, msgtype, typestore=store, serialization_format=encoding)
+    for cid, stamp, raw in scanned.messages:
+        writer.write(connections[cid], stamp, raw)
+    writer.close()
+
+    os.replace(rebuilt_dir / mcap.name, mcap)
+    os.replace(rebuilt_dir / "metadata.yaml", path / "metadata.yaml")
+    shutil.rmtree(staging)
+    return RecoveryReport(path, False, counts, size - scanned.valid_end)

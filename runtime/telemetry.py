@@ -1,0 +1,90 @@
+"""What the control loop reads and writes, and the clock it runs on.
+
+The loop sees the robot through a `TelemetrySource` and acts through a
+`CommandSink`. The MAVLink link implements both; the bag replay implements the
+source and recorders implement the sink, so the same loop and state machine run
+live, in SIL and in replay. All times are seconds on the loop's `Clock`:
+monotonic live, bag time in replay (so a replay is deterministic).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple, Protocol
+
+
+class Telemetry(NamedTuple):
+    """One state estimate of the robot in the site frame (ENU, REP 103)."""
+
+    stamp: float
+    """Sample time as the source reports it (autopilot boot time for MAVLink, bag time in replay), s."""
+    received: float
+    """Arrival time on the loop's clock (s); its age is what the safety limit applies to."""
+    x: float
+    """East (m)."""
+    y: float
+    """North (m)."""
+    psi: float
+    """Heading counter-clockwise from east (rad)."""
+    v: float
+    """Forward speed along the body x axis (m/s)."""
+    omega: float
+    """Yaw rate, positive turning left (rad/s)."""
+
+
+class VehicleStatus(NamedTuple):
+    """The autopilot's last HEARTBEAT."""
+
+    received: float
+    """Arrival time of the heartbeat on the loop's clock (s); now - received is the heartbeat age."""
+    mode: str
+    """Flight mode name, e.g. GUIDED (ArduPilot Rover custom_mode 15) or OFFBOARD (PX4)."""
+    armed: bool
+    system_id: int
+    component_id: int
+    custom_mode: int
+    """Raw custom_mode of the heartbeat (autopilot specific)."""
+
+
+class TelemetrySource(Protocol):
+    """Where the loop gets the robot's state and the vehicle's status."""
+
+    def latest(self) -> Telemetry | None:
+        """The newest state estimate, or None before the first one."""
+        ...
+
+    def vehicle(self) -> VehicleStatus | None:
+        """The newest vehicle status (heartbeat), or None before the first one."""
+        ...
+
+
+class CommandSink(Protocol):
+    """Where the loop's velocity commands go (site-frame semantics: v forward, omega left)."""
+
+    def send(self, stamp: float, v: float, omega: float) -> None:
+        """Command forward speed v (m/s) and yaw rate omega (rad/s, positive left)."""
+        ...
+
+    def stop(self, stamp: float) -> None:
+        """Command zero velocity."""
+        ...
+
+
+class Clock(Protocol):
+    def now(self) -> float:
+        """Current time (s)."""
+        ...
+
+
+class MonotonicClock:
+    """Monotonic time shifted once to read like Unix time.
+
+    Never jumps (NTP steps do not affect it), yet its stamps in a flight record
+    land near the wall-clock time of the flight.
+    """
+
+    def __init__(self) -> None:
+        self._offset = time.time() - time.monotonic()
+
+    def now(self) -> float:
+        return time.monotonic() + self._offset

@@ -1,0 +1,640 @@
+"""Reading ROS bags of any kind: ROS 1 `.bag`, ROS 2 sqlite3 and ROS 2 MCAP.
+
+`open_bag(path)` accepts a ROS 1 `.bag` file, a ROS 2 bag directory (with its
+`metadata.yaml`), or a bare ROS 2 storage file (`.db3`, `.mcap`), including the
+directory of a recording that was killed before it wrote `metadata.yaml`. Reading
+goes through `rosbags.highlevel.AnyReader`, which uses the message definitions the
+bag embeds; bags without them (older ROS 2 sqlite3) fall back to the type store of
+the bag's ROS distribution (ROS 1: Noetic, ROS 2: from `metadata.yaml`, else Humble).
+
+An MCAP file cut short (no footer and summary, as after a kill) cannot be opened by
+rosbags; it is salvaged here record by record up to the last complete chunk, with a
+warning, so a flight record that ended abruptly still replays up to where it ends.
+
+Messages come out as columnar tracks (`OdometryTrack`, `CommandTrack`) in bag order
+with both clocks kept: the header stamp and the log (receive) time, in integer ns.
+Every failure of the bag libraries is reported as one `BagError` naming the file
+(and the topic), never as a traceback.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from sil.errors import SilError
+
+ODOMETRY = "nav_msgs/msg/Odometry"
+TWIST = "geometry_msgs/msg/Twist"
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+STRING = "std_msgs/msg/String"
+COMMAND_TYPES = (TWIST, TWIST_STAMPED)
+
+BagFormat = Literal["ros1", "ros2-sqlite3", "ros2-mcap"]
+Clock = Literal["header", "receive"]
+
+_ROS1_MAGIC = b"#ROSBAG V"
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_SUFFIX_OF_FORMAT: Mapping[BagFormat, str] = {"ros1": ".bag", "ros2-sqlite3": ".db3", "ros2-mcap": ".mcap"}
+
+
+class BagError(SilError):
+    """A bag that cannot be read, or lacks the topic asked for; the CLI exits 2."""
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    msgtype: str
+    """Message type in ROS 2 spelling (`nav_msgs/msg/Odometry`), also for ROS 1 bags."""
+    count: int
+
+
+I64 = npt.NDArray[np.int64]
+F64 = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class OdometryTrack:
+    """The nav_msgs/Odometry messages of one topic, in bag order.
+
+    REP 105: the pose is in `frame_id` (odom or map, ENU), the twist in
+    `child_frame_id` (the base frame), so v is twist.linear.x and omega
+    twist.angular.z, positive turning left.
+    """
+
+    topic: str
+    frame_id: str
+    child_frame_id: str
+    header_ns: I64
+    """header.stamp (ns): sim time or epoch, whatever the publisher used."""
+    log_ns: I64
+    """Time the recorder received the message (ns since the epoch)."""
+    x: F64
+    y: F64
+    psi: F64
+    """Yaw from the orientation quaternion (rad, counter-clockwise from +x, in (-pi, pi])."""
+    v: F64
+    omega: F64
+
+    def __len__(self) -> int:
+        return len(self.log_ns)
+
+    def stamps_ns(self, clock: Clock) -> I64:
+        return self.header_ns if clock == "header" else self.log_ns
+
+
+@dataclass(frozen=True)
+class CommandTrack:
+    """Recorded velocity commands (Twist or TwistStamped), in bag order."""
+
+    topic: str
+    msgtype: str
+    header_ns: I64 | None
+    """header.stamp (ns) for TwistStamped; None for a plain Twist, which has no stamp."""
+    log_ns: I64
+    v: F64
+    omega: F64
+
+    def __len__(self) -> int:
+        return len(self.log_ns)
+
+
+@dataclass(frozen=True)
+class StringMessage:
+    log_ns: int
+    data: str
+
+
+def yaw_of_quaternion(qx: float, qy: float, qz: float, qw: float) -> float:
+    """Yaw (rotation about +z) of a unit quaternion, in (-pi, pi]."""
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return math.pi if yaw == -math.pi else yaw
+
+
+def _stamp_ns(header: Any) -> int:
+    stamp = header.stamp
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _odometry_fields(msg: Any) -> tuple[int, float, float, float, float, float, float, float, float]:
+    """(stamp ns, x, y, qx, qy, qz, qw, v, omega) of a deserialized Odometry."""
+    position, q, twist = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
+    return (
+        _stamp_ns(msg.header), float(position.x), float(position.y), float(q.x), float(q.y), float(q.z), float(q.w),
+        float(twist.linear.x), float(twist.angular.z),
+    )
+
+
+_POSE_AND_TWIST = 680
+"""Bytes from pose.pose.position to the end of twist.covariance: 7 + 36 + 6 + 36 doubles."""
+_TWIST_LINEAR_X = 344
+_TWIST_ANGULAR_Z = 384
+
+
+class OdometryLayout:
+    """Where nav_msgs/Odometry keeps its fields in the two serializations (little-endian only).
+
+    CDR (ROS 2): a 4-byte encapsulation header, then header.stamp (int32 sec,
+    uint32 nanosec), frame_id and child_frame_id (uint32 length with the NUL, then
+    the bytes), the doubles aligned to 8 from the payload start. ROS 1: no
+    encapsulation, header.seq first, strings without NUL, no alignment.
+    """
+
+    CDR: OdometryLayout
+    ROS1: OdometryLayout
+
+    def __init__(self, ros1: bool) -> None:
+        self.ros1 = ros1
+
+    def decode(self, raw: bytes) -> tuple[int, float, float, float, float, float, float, float, float] | None:
+        """(stamp ns, x, y, qx, qy, qz, qw, v, omega), or None when the bytes do not fit the layout."""
+        try:
+            if self.ros1:
+                _, sec, nanosec, frame = struct.unpack_from("<IIII", raw, 0)
+                (child,) = struct.unpack_from("<I", raw, 16 + frame)
+                at = 20 + frame + child
+            else:
+                if raw[:2] != b"\x00\x01":  # CDR little-endian
+                    return None
+                sec, nanosec, frame = struct.unpack_from("<iII", raw, 4)
+                at = 4 + ((12 + frame + 3) & ~3)
+                (child,) = struct.unpack_from("<I", raw, at)
+                at = 4 + ((at - 4 + 4 + child + 7) & ~7)
+        except struct.error:
+            return None
+        if len(raw) != at + _POSE_AND_TWIST:
+            return None
+        x, y, _, qx, qy, qz, qw = struct.unpack_from("<7d", raw, at)
+        (v,) = struct.unpack_from("<d", raw, at + _TWIST_LINEAR_X)
+        (omega,) = struct.unpack_from("<d", raw, at + _TWIST_ANGULAR_Z)
+        return sec * 1_000_000_000 + nanosec, x, y, qx, qy, qz, qw, v, omega
+
+
+OdometryLayout.CDR = OdometryLayout(ros1=False)
+OdometryLayout.ROS1 = OdometryLayout(ros1=True)
+
+
+class _Storage:
+    """What both readers (rosbags, and the MCAP salvager) offer."""
+
+    topics: dict[str, Topic]
+    warnings: list[str]
+    ros1: bool
+    """ROS 1 serialization (else CDR)."""
+
+    def raw(self, topics: Sequence[str]) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, log time ns, serialized message), in log-time order."""
+        raise NotImplementedError
+
+    def deserialize(self, topic: str, raw: bytes) -> Any:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+class Bag:
+    """An open bag; use as a context manager (`with open_bag(path) as bag:`)."""
+
+    def __init__(self, path: Path, bag_format: BagFormat, storage: _Storage) -> None:
+        self.path = path
+        self.format: BagFormat = bag_format
+        self._storage = storage
+        self.topics: Mapping[str, Topic] = storage.topics
+        self.warnings: list[str] = storage.warnings
+        """Things the user should know (salvaged truncated file, missing metadata)."""
+
+    def __enter__(self) -> Bag:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._storage.close()
+
+    @property
+    def truncated(self) -> bool:
+        return isinstance(self._storage, _SalvagedMcap)
+
+    def topics_of_type(self, *msgtypes: str) -> list[Topic]:
+        return [t for t in self.topics.values() if t.msgtype in msgtypes]
+
+    def _listing(self) -> str:
+        if not self.topics:
+            return "the bag has no topics"
+        return "topics: " + ", ".join(f"{t.name} ({t.msgtype})" for t in sorted(self.topics.values(), key=lambda t: t.name))
+
+    def require_topic(self, name: str, msgtypes: Sequence[str], option: str) -> Topic:
+        """The topic `name`, checked to be of one of `msgtypes` (error names the file and topic)."""
+        topic = self.topics.get(name)
+        if topic is None:
+            msg = f"{self.path}: {option} {name}: no such topic ({self._listing()})"
+            raise BagError(msg)
+        if topic.msgtype not in msgtypes:
+            msg = f"{self.path}: {option} {name}: expected {' or '.join(msgtypes)}, got {topic.msgtype}"
+            raise BagError(msg)
+        return topic
+
+    def find_odometry_topic(self, requested: str | None = None) -> str:
+        """The Odometry topic: `requested`, else the only one in the bag (error listing candidates)."""
+        if requested is not None:
+            return self.require_topic(requested, (ODOMETRY,), "--odom-topic").name
+        candidates = self.topics_of_type(ODOMETRY)
+        if len(candidates) == 1:
+            return candidates[0].name
+        if not candidates:
+            msg = f"{self.path}: no {ODOMETRY} topic ({self._listing()})"
+            raise BagError(msg)
+        names = ", ".join(sorted(t.name for t in candidates))
+        msg = f"{self.path}: several {ODOMETRY} topics ({names}); choose one with --odom-topic"
+        raise BagError(msg)
+
+    def find_command_topic(self, requested: str | None = None) -> tuple[str | None, str | None]:
+        """(topic or None, why there is none): `requested`, else the only Twist/TwistStamped topic."""
+        if requested is not None:
+            return self.require_topic(requested, COMMAND_TYPES, "--cmd-topic").name, None
+        candidates = self.topics_of_type(*COMMAND_TYPES)
+        if len(candidates) == 1:
+            return candidates[0].name, None
+        if not candidates:
+            return None, "the bag has no Twist or TwistStamped topic"
+        names = ", ".join(sorted(t.name for t in candidates))
+        return None, f"several velocity command topics ({names}); choose one with --cmd-topic"
+
+    def _raw(self, topic: str) -> Iterator[tuple[int, bytes]]:
+        try:
+            for _, log_ns, raw in self._storage.raw([topic]):
+                yield log_ns, raw
+        except BagError:
+            raise
+        except Exception as exc:
+            # rosbags, apsw and the (de)compressors raise assorted types on damaged files.
+            msg = f"{self.path}: topic {topic}: cannot read the messages: {type(exc).__name__}: {exc}"
+            raise BagError(msg) from exc
+
+    def _deserialize(self, topic: str, raw: bytes) -> Any:
+        try:
+            return self._storage.deserialize(topic, raw)
+        except BagError:
+            raise
+        except Exception as exc:
+            msg = f"{self.path}: topic {topic}: cannot deserialize a message: {type(exc).__name__}: {exc}"
+            raise BagError(msg) from exc
+
+    def _read(self, topic: str) -> Iterator[tuple[int, Any]]:
+        for log_ns, raw in self._raw(topic):
+            yield log_ns, self._deserialize(topic, raw)
+
+    def odometry(self, topic: str) -> OdometryTrack:
+        """All messages of an Odometry topic as a track.
+
+        The fields needed sit at fixed offsets once the two frame-id strings are
+        skipped, so messages are decoded with `struct` (`OdometryLayout`), about ten
+        times faster than a full deserialization. The first message is also
+        deserialized by rosbags and must agree to the bit, else (an unexpected layout)
+        every message goes through rosbags; so does any message of another length.
+        """
+        self.require_topic(topic, (ODOMETRY,), "topic")
+        layout = OdometryLayout.ROS1 if self._storage.ros1 else OdometryLayout.CDR
+        header_ns: list[int] = []
+        log_ns: list[int] = []
+        rows: list[tuple[float, ...]] = []
+        frame_id = child_frame_id = ""
+        fast = True
+        for log, raw in self._raw(topic):
+            row = layout.decode(raw) if fast else None
+            if not header_ns:
+                msg = self._deserialize(topic, raw)
+                frame_id, child_frame_id = str(msg.header.frame_id), str(msg.child_frame_id)
+                full = _odometry_fields(msg)
+                if row != full:
+                    fast, row = False, full
+            if row is None:
+                row = _odometry_fields(self._deserialize(topic, raw))
+            header_ns.append(int(row[0]))
+            log_ns.append(log)
+            rows.append(row[1:])
+        if not rows:
+            msg = f"{self.path}: topic {topic}: has no messages"
+            raise BagError(msg)
+        data = np.asarray(rows, dtype=np.float64)
+        psi = [yaw_of_quaternion(qx, qy, qz, qw) for qx, qy, qz, qw in data[:, 2:6].tolist()]
+        return OdometryTrack(
+            topic=topic,
+            frame_id=frame_id,
+            child_frame_id=child_frame_id,
+            header_ns=np.asarray(header_ns, dtype=np.int64),
+            log_ns=np.asarray(log_ns, dtype=np.int64),
+            x=data[:, 0].copy(),
+            y=data[:, 1].copy(),
+            psi=np.asarray(psi, dtype=np.float64),
+            v=data[:, 6].copy(),
+            omega=data[:, 7].copy(),
+        )
+
+    def commands(self, topic: str) -> CommandTrack:
+        """All messages of a Twist or TwistStamped topic as a track (may be empty)."""
+        msgtype = self.require_topic(topic, COMMAND_TYPES, "topic").msgtype
+        stamped = msgtype == TWIST_STAMPED
+        header_ns: list[int] = []
+        log_ns: list[int] = []
+        v: list[float] = []
+        omega: list[float] = []
+        for log, msg in self._read(topic):
+            twist = msg.twist if stamped else msg
+            if stamped:
+                header_ns.append(_stamp_ns(msg.header))
+            log_ns.append(log)
+            v.append(float(twist.linear.x))
+            omega.append(float(twist.angular.z))
+        return CommandTrack(
+            topic=topic,
+            msgtype=msgtype,
+            header_ns=np.asarray(header_ns, dtype=np.int64) if stamped else None,
+            log_ns=np.asarray(log_ns, dtype=np.int64),
+            v=np.asarray(v, dtype=np.float64),
+            omega=np.asarray(omega, dtype=np.float64),
+        )
+
+    def strings(self, topic: str) -> list[StringMessage]:
+        """All messages of a std_msgs/String topic."""
+        self.require_topic(topic, (STRING,), "topic")
+        return [StringMessage(log, str(msg.data)) for log, msg in self._read(topic)]
+
+
+def _magic(path: Path) -> bytes:
+    with path.open("rb") as f:
+        return f.read(16)
+
+
+def _format_of_file(path: Path) -> BagFormat:
+    try:
+        head = _magic(path)
+    except OSError as exc:
+        msg = f"{path}: cannot read: {exc.strerror or exc}"
+        raise BagError(msg) from exc
+    if not head:
+        msg = f"{path}: empty file, not a bag"
+        raise BagError(msg)
+    bag_format: BagFormat
+    if head.startswith(_ROS1_MAGIC):
+        bag_format = "ros1"
+    elif head.startswith(_SQLITE_MAGIC):
+        bag_format = "ros2-sqlite3"
+    elif head.startswith(_MCAP_MAGIC):
+        bag_format = "ros2-mcap"
+    else:
+        msg = f"{path}: not a ROS bag (expected a ROS 1 .bag, a ROS 2 .db3 or .mcap file, got file magic {head[:8]!r})"
+        raise BagError(msg)
+    suffix = _SUFFIX_OF_FORMAT[bag_format]
+    if path.suffix != suffix:
+        # rosbags picks the reader from the suffix.
+        msg = f"{path}: looks like a {bag_format} bag but is not named *{suffix}; rename it"
+        raise BagError(msg)
+    return bag_format
+
+
+def _mcap_footer_ok(path: Path) -> bool:
+    """True when the file ends in a well-formed MCAP footer (else it was cut short)."""
+    size = path.stat().st_size
+    if size < 8 + 37:
+        return False
+    with path.open("rb") as f:
+        f.seek(-37, 2)
+        tail = f.read(37)
+    return tail[:9] == b"\x02\x14\x00\x00\x00\x00\x00\x00\x00" and tail[-8:] == _MCAP_MAGIC
+
+
+def _ros_distro(directory: Path) -> str | None:
+    import yaml
+
+    try:
+        tree = yaml.safe_load((directory / "metadata.yaml").read_text(encoding="utf-8"))
+        distro = tree["rosbag2_bagfile_information"].get("ros_distro")
+    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+        return None  # rosbags reports a bad metadata.yaml itself, with its reason
+    return str(distro) if distro else None
+
+
+def _default_typestore(bag_format: BagFormat, distro: str | None) -> Any:
+    from rosbags.typesys import Stores, get_typestore
+
+    if bag_format == "ros1":
+        return get_typestore(Stores.ROS1_NOETIC)
+    store = getattr(Stores, f"ROS2_{distro.upper()}", None) if distro else None
+    return get_typestore(store if store is not None else Stores.ROS2_HUMBLE)
+
+
+class _RosbagsStorage(_Storage):
+    def __init__(self, path: Path, bag_format: BagFormat, distro: str | None) -> None:
+        from rosbags.highlevel import AnyReader
+
+        self._reader = AnyReader([path], default_typestore=_default_typestore(bag_format, distro))
+        self._reader.open()
+        self.ros1 = bag_format == "ros1"
+        self.warnings = []
+        self.topics = {
+            name: Topic(name, info.msgtype or "", info.msgcount) for name, info in self._reader.topics.items()
+        }
+
+    def raw(self, topics: Sequence[str]) -> Iterator[tuple[str, int, bytes]]:
+        connections = [c for c in self._reader.connections if c.topic in topics]
+        for connection, log_ns, raw in self._reader.messages(connections=connections):
+            yield connection.topic, log_ns, raw
+
+    def deserialize(self, topic: str, raw: bytes) -> Any:
+        msgtype = self.topics[topic].msgtype
+        try:
+            return self._reader.deserialize(raw, msgtype)
+        except KeyError as exc:
+            msg = f"topic {topic}: unknown message type {msgtype} (the bag embeds no definition for it)"
+            raise BagError(msg) from exc
+
+    def close(self) -> None:
+        self._reader.close()
+
+
+@dataclass(frozen=True)
+class _Channel:
+    topic: str
+    msgtype: str
+
+
+class _SalvagedMcap(_Storage):
+    """The complete records of an MCAP file that was cut short (no footer, no summary).
+
+    Reads top-level records (and the records inside chunks) until the first one
+    that does not fit in the file; what the writer still held in memory is lost.
+    """
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.rosbag2.storage_mcap import decompress
+        from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+        data = path.read_bytes()
+        schemas: dict[int, tuple[str, str, str]] = {}
+        self._channels: dict[int, _Channel] = {}
+        self._messages: list[tuple[int, int, bytes]] = []
+        end = self._walk(data, len(_MCAP_MAGIC), len(data), schemas, decompress, top_level=True)
+        types: dict[str, Any] = {}
+        for name, encoding, text in schemas.values():
+            if encoding == "ros2msg":
+                types.update(get_types_from_msg(text, name))
+            elif encoding == "ros2idl":
+                types.update(get_types_from_idl(text))
+        self._typestore = get_typestore(Stores.EMPTY)
+        self._typestore.register(types)
+        self.ros1 = False
+        self._messages.sort(key=lambda m: m[1])
+        counts: dict[int, int] = {}
+        for channel_id, _, _ in self._messages:
+            counts[channel_id] = counts.get(channel_id, 0) + 1
+        self.topics = {}
+        for channel_id, channel in self._channels.items():
+            known = self.topics.get(channel.topic)
+            count = counts.get(channel_id, 0) + (known.count if known else 0)
+            self.topics[channel.topic] = Topic(channel.topic, channel.msgtype, count)
+        if self._messages:
+            span = (self._messages[-1][1] - self._messages[0][1]) * 1e-9
+            where = f"read {len(self._messages)} messages ({span:.2f} s) up to byte {end} of {len(data)}"
+        else:
+            where = f"no complete message in its {len(data)} bytes"
+        self.warnings = [f"{path}: truncated MCAP (no footer; the recording was not closed): {where}"]
+
+    def _walk(
+        self,
+        data: bytes,
+        pos: int,
+        end: int,
+        schemas: dict[int, tuple[str, str, str]],
+        decompress: Callable[[bytes, str, int, int], bytes],
+        *,
+        top_level: bool,
+    ) -> int:
+        """Parse records in data[pos:end]; return where the last complete one ends."""
+        while pos + 9 <= end:
+            opcode = data[pos]
+            length = int(struct.unpack_from("<Q", data, pos + 1)[0])
+            body_start = pos + 9
+            body_end = body_start + length
+            if body_end > end:
+                break
+            if opcode == 0x03:  # Schema
+                (schema_id,) = struct.unpack_from("<H", data, body_start)
+                name, at = _mcap_string(data, body_start + 2)
+                encoding, at = _mcap_string(data, at)
+                (size,) = struct.unpack_from("<I", data, at)
+                schemas[schema_id] = (name, encoding, data[at + 4 : at + 4 + size].decode())
+            elif opcode == 0x04:  # Channel
+                channel_id, schema_id = struct.unpack_from("<HH", data, body_start)
+                topic, _ = _mcap_string(data, body_start + 4)
+                schema = schemas.get(schema_id)
+                if schema is not None:
+                    self._channels[channel_id] = _Channel(topic, schema[0])
+            elif opcode == 0x05:  # Message
+                channel_id, _, log_ns, _ = struct.unpack_from("<HIQQ", data, body_start)
+                self._messages.append((channel_id, log_ns, data[body_start + 22 : body_end]))
+            elif opcode == 0x06 and top_level:  # Chunk
+                _, _, size, crc = struct.unpack_from("<QQQI", data, body_start)
+                compression, at = _mcap_string(data, body_start + 28)
+                (compressed_size,) = struct.unpack_from("<Q", data, at)
+                inner = decompress(data[at + 8 : at + 8 + compressed_size], compression, size, crc)
+                self._walk(inner, 0, len(inner), schemas, decompress, top_level=False)
+            elif opcode in (0x02, 0x0F):  # Footer, DataEnd
+                return body_end
+            pos = body_end
+        return pos
+
+    def raw(self, topics: Sequence[str]) -> Iterator[tuple[str, int, bytes]]:
+        wanted = {cid for cid, ch in self._channels.items() if ch.topic in topics}
+        for channel_id, log_ns, raw in self._messages:
+            if channel_id in wanted:
+                yield self._channels[channel_id].topic, log_ns, raw
+
+    def deserialize(self, topic: str, raw: bytes) -> Any:
+        msgtype = self.topics[topic].msgtype
+        try:
+            return self._typestore.deserialize_cdr(raw, msgtype)
+        except KeyError as exc:
+            msg = f"topic {topic}: unknown message type {msgtype} (no schema in the file)"
+            raise BagError(msg) from exc
+
+    def close(self) -> None:
+        self._messages.clear()
+
+
+def _mcap_string(data: bytes, at: int) -> tuple[str, int]:
+    (size,) = struct.unpack_from("<I", data, at)
+    return data[at + 4 : at + 4 + size].decode(), at + 4 + size
+
+
+def _storage_files(directory: Path) -> list[Path]:
+    return sorted(p for p in directory.iterdir() if p.suffix in (".db3", ".mcap"))
+
+
+def _resolve(path: Path) -> tuple[Path, BagFormat, str | None, list[str]]:
+    """(what to hand to rosbags, its format, ROS distro, warnings) for a bag path."""
+    if not path.exists():
+        msg = f"{path}: no such file or directory"
+        raise BagError(msg)
+    if not path.is_dir():
+        return path, _format_of_file(path), None, []
+    files = _storage_files(path)
+    if not files:
+        msg = f"{path}: not a ROS 2 bag directory (no .db3 or .mcap file in it)"
+        raise BagError(msg)
+    formats = {_format_of_file(f) for f in files}
+    if len(formats) > 1:
+        msg = f"{path}: mixes storage formats ({', '.join(sorted(formats))})"
+        raise BagError(msg)
+    bag_format = formats.pop()
+    if (path / "metadata.yaml").exists():
+        return path, bag_format, _ros_distro(path), []
+    if len(files) > 1:
+        msg = f"{path}: no metadata.yaml and {len(files)} storage files; cannot tell their order"
+        raise BagError(msg)
+    warning = f"{path}: no metadata.yaml (the recording was not closed); reading {files[0].name} directly"
+    return files[0], bag_format, None, [warning]
+
+
+def open_bag(path: str | Path) -> Bag:
+    """Open any ROS 1 or ROS 2 bag for reading (see the module docstring)."""
+    path = Path(path)
+    target, bag_format, distro, warnings = _resolve(path)
+    candidates = _storage_files(target) if target.is_dir() else [target]
+    mcap_files = [f for f in candidates if f.suffix == ".mcap"]
+    cut_short = [f for f in mcap_files if not _mcap_footer_ok(f)]
+    storage: _Storage
+    if cut_short:
+        if len(mcap_files) > 1:
+            msg = f"{cut_short[0]}: truncated MCAP in a split bag; salvaging split bags is not supported"
+            raise BagError(msg)
+        try:
+            storage = _SalvagedMcap(cut_short[0])
+        except (struct.error, UnicodeDecodeError, ValueError) as exc:
+            msg = f"{cut_short[0]}: damaged MCAP: {exc}"
+            raise BagError(msg) from exc
+        except Exception as exc:
+            # rosbags' decompressor and type parser raise their own error types.
+            msg = f"{cut_short[0]}: damaged MCAP: {type(exc).__name__}: {exc}"
+            raise BagError(msg) from exc
+    else:
+        try:
+            storage = _RosbagsStorage(target, bag_format, distro)
+        except Exception as exc:
+            # The bag libraries raise many types (ReaderError, apsw errors, struct.error...).
+            hint = "; an unindexed ROS 1 bag needs `rosbag reindex`" if bag_format == "ros1" else ""
+            msg = f"{path}: cannot open the {bag_format} bag: {type(exc).__name__}: {exc}{hint}"
+            raise BagError(msg) from exc
+    storage.warnings = warnings + storage.warnings
+    return Bag(path, bag_format, storage)

@@ -1,0 +1,297 @@
+"""Pictures of runs and of training, headless (matplotlib's Agg canvas, no pyplot state).
+
+`plot_runs(course, traces, out)` draws the paper's Figure 3: on the left the
+trajectories over the site map (bounds, buildings and barricades filled, each
+subtask's exit region in yellow as a disk with its heading wedge), several runs
+overlaid; on the right, stacked over time, the active subtask's index, the position
+and heading errors with respect to the active subtask's exit pose (the exit
+thresholds dashed) and the speed.
+
+`plot_training(progress, out)` draws the training curves and schedule from a
+training progress file (`TRAINING_PROGRESS_FORMAT`, written by `vcrl train`):
+
+    {"subtasks": {"c0": {"steps": [100000, 150000], "p_hat": [0.62, 0.97],
+                         "required": 0.95}, ...},          # "required" optional
+     "schedule": [{"subtask": "c0", "start_step": 0, "steps": 100000}, ...]}
+
+`steps` are cumulative environment steps of that subtask's policy at each estimate;
+`start_step`/`steps` of a schedule entry place one training job on the run's
+global step axis.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.regions import wrap_angles
+from sil.assess import Course, RecordTrace
+from sil.errors import SilError
+
+TRAINING_PROGRESS_FORMAT = "training-progress.json"
+"""File name `vcrl plot RUNDIR` looks for in a run directory."""
+
+_RUN_COLOURS = ("tab:blue", "tab:green", "tab:red", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:cyan")
+_EXIT_YELLOW = "#f5d90a"
+
+
+class PlotError(SilError):
+    """Input a plot cannot be drawn from; the CLI exits 2."""
+
+
+def _figure(width: float, height: float) -> Any:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(width, height), dpi=110)
+    FigureCanvasAgg(figure)
+    return figure
+
+
+def _draw_site(ax: Any, course: Course) -> None:
+    from matplotlib.patches import Circle, Polygon, Rectangle, Wedge
+
+    b = course.bounds
+    ax.add_patch(Rectangle((b.xmin, b.ymin), b.xmax - b.xmin, b.ymax - b.ymin, fill=False, edgecolor="black", lw=1.5))
+    for obstacle in course.obstacles:
+        building = obstacle.kind == "building"
+        ax.add_patch(
+            Polygon(
+                obstacle.vertices,
+                closed=True,
+                facecolor="0.55" if building else "#8b1a1a",
+                edgecolor="black",
+                hatch=None if building else "//",
+                lw=1.0,
+                zorder=2,
+            )
+        )
+    seen: set[tuple[float, float, float]] = set()
+    for subtask in course.subtasks:
+        region = subtask.exit
+        key = (region.cx, region.cy, region.heading)
+        ax.add_patch(
+            Circle((region.cx, region.cy), region.radius, facecolor=_EXIT_YELLOW, edgecolor="#b59b00", alpha=0.75, zorder=3)
+        )
+        if not region.any_heading:
+            centre = math.degrees(region.heading)
+            half = math.degrees(region.half_width)
+            # The wedge reaches past the disk so the heading interval reads at map scale.
+            ax.add_patch(
+                Wedge(
+                    (region.cx, region.cy), region.radius * 2.2, centre - half, centre + half,
+                    facecolor=_EXIT_YELLOW, edgecolor="#b59b00", alpha=0.45, zorder=3,
+                )
+            )
+        if key not in seen:
+            seen.add(key)
+            ax.annotate(
+                subtask.id, (region.cx, region.cy), xytext=(0, -region.radius * 9 - 6), textcoords="offset points",
+                ha="center", va="top", fontsize=7, color="0.25", zorder=6,
+            )
+        else:
+            ax.annotate(subtask.id, (region.cx, region.cy), xytext=(12, -16), textcoords="offset points",
+                        fontsize=7, color="0.25", zorder=6)
+    margin = 1.0
+    ax.set_xlim(b.xmin - margin, b.xmax + margin)
+    ax.set_ylim(b.ymin - margin, b.ymax + margin)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east [m]")
+    ax.set_ylabel("y north [m]")
+
+
+@dataclass(frozen=True)
+class _Errors:
+    t: np.ndarray
+    index: np.ndarray
+    position: np.ndarray
+    heading: np.ndarray
+    radius: np.ndarray
+    half_width: np.ndarray
+
+
+def _errors(course: Course, trace: RecordTrace) -> _Errors:
+    """Per sample: active subtask index (NaN when none), errors and thresholds of its exit region."""
+    active = trace.active
+    on = active >= 0
+    cx = np.full(len(active), np.nan)
+    cy, heading, radius, half = cx.copy(), cx.copy(), cx.copy(), cx.copy()
+    for k, subtask in enumerate(course.subtasks):
+        mask = active == k
+        cx[mask], cy[mask] = subtask.exit.cx, subtask.exit.cy
+        heading[mask], radius[mask] = subtask.exit.heading, subtask.exit.radius
+        half[mask] = subtask.exit.half_width
+    index = np.where(on, active.astype(np.float64), np.nan)
+    position = np.hypot(trace.x - cx, trace.y - cy)
+    heading_error = np.abs(wrap_angles(np.where(on, trace.psi - heading, 0.0)))
+    return _Errors(trace.t, index, position, np.where(on, heading_error, np.nan), radius, half)
+
+
+def plot_runs(course: Course, traces: Sequence[RecordTrace], out: str | Path) -> Path:
+    """Draw Figure 3 for `traces` over the course's site into the PNG `out`."""
+    if not traces:
+        msg = "plot: no records to draw"
+        raise PlotError(msg)
+    figure = _figure(15.0, 6.0)
+    grid = figure.add_gridspec(4, 2, width_ratios=(1.35, 1.0), hspace=0.12, wspace=0.16)
+    site = figure.add_subplot(grid[:, 0])
+    _draw_site(site, course)
+    axes = [figure.add_subplot(grid[0, 1])]
+    axes += [figure.add_subplot(grid[row, 1], sharex=axes[0]) for row in (1, 2, 3)]
+    for n, trace in enumerate(traces):
+        colour = _RUN_COLOURS[n % len(_RUN_COLOURS)]
+        label = Path(trace.source).name or trace.source
+        site.plot(trace.x, trace.y, color=colour, lw=1.4, label=label, zorder=4)
+        site.plot(trace.x[:1], trace.y[:1], "o", color=colour, ms=5, zorder=5)
+        site.plot(trace.x[-1:], trace.y[-1:], "x", color=colour, ms=6, zorder=5)
+        e = _errors(course, trace)
+        axes[0].step(e.t, e.index, where="post", color=colour, lw=1.3)
+        axes[1].plot(e.t, e.position, color=colour, lw=1.1)
+        axes[2].plot(e.t, e.heading, color=colour, lw=1.1)
+        axes[3].plot(trace.t, trace.v, color=colour, lw=1.1)
+        # Thresholds of the active subtask's exit region: dashed black, as in the paper.
+        axes[1].plot(e.t, e.radius, "k--", lw=0.9)
+        axes[2].plot(e.t, e.half_width, "k--", lw=0.9)
+    axes[3].axhline(course.v_max, color="0.6", ls=":", lw=0.8)
+    site.legend(loc="upper left", fontsize=7, framealpha=0.85)
+    ids = [s.id for s in course.subtasks]
+    axes[0].set_yticks(range(len(ids)), ids, fontsize=7)
+    axes[0].set_ylim(-0.5, len(ids) - 0.5)
+    for ax, label in zip(axes, ("subtask", "position\nerror [m]", "heading\nerror [rad]", "speed [m/s]"), strict=True):
+        ax.set_ylabel(label, fontsize=8)
+        ax.grid(True, lw=0.3, alpha=0.6)
+        ax.tick_params(labelsize=7)
+    for ax in axes[:-1]:
+        ax.tick_params(labelbottom=False)
+    axes[1].set_ylim(bottom=0.0)
+    axes[2].set_ylim(0.0, math.pi)
+    axes[3].set_ylim(bottom=min(0.0, float(np.nanmin([np.min(t.v) for t in traces]))) - 0.05)
+    axes[3].set_xlabel("time [s]")
+    figure.suptitle(f"{course.name}: {len(traces)} run(s)", fontsize=10, y=0.94)
+    return _save(figure, out)
+
+
+def _save(figure: Any, out: str | Path) -> Path:
+    path = Path(out)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        figure.savefig(path, bbox_inches="tight")
+    except OSError as exc:
+        msg = f"{path}: cannot write the plot: {exc.strerror or exc}"
+        raise PlotError(msg) from exc
+    return path
+
+
+@dataclass(frozen=True)
+class Curve:
+    steps: tuple[float, ...]
+    p_hat: tuple[float, ...]
+    required: float | None
+
+
+@dataclass(frozen=True)
+class Job:
+    subtask: str
+    start_step: float
+    steps: float
+
+
+@dataclass(frozen=True)
+class TrainingProgress:
+    curves: Mapping[str, Curve]
+    schedule: tuple[Job, ...]
+
+
+def _fail(where: Path, field: str, expected: str, got: object) -> PlotError:
+    msg = f"{where}: {field}: expected {expected}, got {got!r}"
+    return PlotError(msg)
+
+
+def _numbers(node: object, where: Path, field: str) -> tuple[float, ...]:
+    if not isinstance(node, list) or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in node):
+        raise _fail(where, field, "a list of numbers", node)
+    return tuple(float(v) for v in node)
+
+
+def load_training_progress(path: str | Path) -> TrainingProgress:
+    """Read a training progress file (format in the module docstring); a directory means its progress file."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / TRAINING_PROGRESS_FORMAT
+    try:
+        tree = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        msg = f"{path}: cannot read the training progress: {exc.strerror or exc}"
+        raise PlotError(msg) from exc
+    except json.JSONDecodeError as exc:
+        msg = f"{path}: not valid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}"
+        raise PlotError(msg) from exc
+    if not isinstance(tree, dict) or not isinstance(tree.get("subtasks"), dict):
+        raise _fail(path, "subtasks", "a mapping of subtask id to {steps, p_hat}", tree.get("subtasks") if isinstance(tree, dict) else tree)
+    curves: dict[str, Curve] = {}
+    for subtask_id, node in tree["subtasks"].items():
+        key = f"subtasks.{subtask_id}"
+        if not isinstance(node, dict):
+            raise _fail(path, key, "a mapping with steps and p_hat", node)
+        steps = _numbers(node.get("steps"), path, f"{key}.steps")
+        p_hat = _numbers(node.get("p_hat"), path, f"{key}.p_hat")
+        if len(steps) != len(p_hat):
+            raise _fail(path, f"{key}.p_hat", f"{len(steps)} values (one per step count)", len(p_hat))
+        required = node.get("required")
+        if required is not None and (isinstance(required, bool) or not isinstance(required, int | float)):
+            raise _fail(path, f"{key}.required", "a probability", required)
+        curves[str(subtask_id)] = Curve(steps, p_hat, None if required is None else float(required))
+    schedule_node = tree.get("schedule", [])
+    if not isinstance(schedule_node, list):
+        raise _fail(path, "schedule", "a list of {subtask, start_step, steps}", schedule_node)
+    jobs = []
+    for i, item in enumerate(schedule_node):
+        key = f"schedule[{i}]"
+        if not isinstance(item, dict) or not {"subtask", "start_step", "steps"} <= item.keys():
+            raise _fail(path, key, "{subtask, start_step, steps}", item)
+        start_step, job_steps = _numbers([item["start_step"], item["steps"]], path, key)
+        jobs.append(Job(str(item["subtask"]), start_step, job_steps))
+    return TrainingProgress(curves, tuple(jobs))
+
+
+def plot_training(progress: TrainingProgress, out: str | Path) -> Path:
+    """Training curves (estimated success against steps) beside the training schedule."""
+    if not progress.curves and not progress.schedule:
+        msg = "plot: the training progress has no subtasks and no schedule"
+        raise PlotError(msg)
+    figure = _figure(13.0, 5.0)
+    curves_ax, schedule_ax = figure.subplots(1, 2, gridspec_kw={"width_ratios": (1.2, 1.0)})
+    ids = sorted(set(progress.curves) | {job.subtask for job in progress.schedule}, key=_natural)
+    colour_of = {sid: _RUN_COLOURS[i % len(_RUN_COLOURS)] for i, sid in enumerate(ids)}
+    for sid, curve in progress.curves.items():
+        curves_ax.plot(curve.steps, curve.p_hat, "o-", ms=3, color=colour_of[sid], label=sid)
+        if curve.required is not None:
+            curves_ax.axhline(curve.required, color=colour_of[sid], ls="--", lw=0.8)
+    curves_ax.set_xlabel("environment steps of the subtask's policy")
+    curves_ax.set_ylabel("estimated success p_hat")
+    curves_ax.set_ylim(-0.02, 1.02)
+    curves_ax.grid(True, lw=0.3)
+    if progress.curves:
+        curves_ax.legend(fontsize=7, ncol=2)
+    rows = {sid: i for i, sid in enumerate(ids)}
+    for job in progress.schedule:
+        schedule_ax.barh(rows[job.subtask], job.steps, left=job.start_step, height=0.6, color=colour_of[job.subtask])
+    schedule_ax.set_yticks(range(len(ids)), ids, fontsize=8)
+    schedule_ax.invert_yaxis()
+    schedule_ax.set_xlabel("steps of the training run")
+    schedule_ax.set_title("training schedule", fontsize=9)
+    schedule_ax.grid(True, axis="x", lw=0.3)
+    curves_ax.set_title("training curves", fontsize=9)
+    return _save(figure, out)
+
+
+def _natural(text: str) -> tuple[str, int]:
+    head = text.rstrip("0123456789")
+    tail = text[len(head):]
+    return head, int(tail) if tail else -1

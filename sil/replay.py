@@ -1,0 +1,624 @@
+"""Replaying a bag through the onboard runtime: what would the policies have commanded?
+
+`prepare_replay` reads a bag (any format, see `sil.bags`), converts its
+nav_msgs/Odometry into the runtime's `Telemetry` in the site frame, and keeps the
+recorded velocity commands when there are some. `replay` then drives the runtime's
+own tick (`runtime.loop.ControlTick`: safety monitor, meta-policy state machine,
+observation function, ONNX policies, flight recorder) at the bundle's control rate
+in the bag's time. No wall clock is read on that path, so a replay is a pure
+function of the bag and the bundle (`on_tick` lets a caller pace the output).
+
+Time: every stamp becomes seconds since the bag's first odometry message on the
+chosen clock, `header` (header.stamp: sim time near 0 or epoch, either works) or
+`receive` (the recorder's log time). Tick k runs at k / control_hz and sees the
+newest odometry message stamped at or before it, as the live loop sees the newest
+sample that arrived. Nothing in a bag says what the autopilot's mode was, so the
+vehicle counts as ready (in the expected mode and armed) throughout, except in a
+flight record, where it follows the record's states. (The runtime's tick times its
+own work with perf_counter for its statistics; nothing decided reads a clock.)
+
+Frames: odometry follows REP 105 (pose in the odom/map frame, ENU; twist in the
+base frame), so x, y, yaw come from the pose and v = twist.linear.x,
+omega = twist.angular.z. With `align="first-pose"` the mission is laid onto the bag
+by the rigid 2D transform that puts the bag's first pose on the mission's initial
+pose; with `align="none"` the bag's frame is the site frame.
+
+A vcrl flight record (it has /vcrl/diagnostics, `runtime.record`) is replayed at
+its own recorded tick times, and each tick is compared with the record: state,
+subtask, the observation the policy got and the command sent.
+`Determinism.first_divergence` says at which tick and why they part (and names the
+record's transition at that tick, and a different bundle when the record names
+its bundle with a `BUNDLE_NOTICE` event, as replay outputs do).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from runtime.daemon import build_mission
+from runtime.frames import IDENTITY, FrameTransform
+from runtime.loop import ControlTick, TickRecorder, TickTimings
+from runtime.mission import MissionConfig, MissionState, TickOutput
+from runtime.observation import OBS_NAMES
+from runtime.record import DIAGNOSTICS_TOPIC, EVENTS_TOPIC, STRING_TYPE
+from runtime.safety import SafetyConfig, SafetyMonitor
+from runtime.spec import Pose
+from runtime.telemetry import Telemetry, VehicleStatus
+from sil.assess import Poses, first_pose_alignment
+from sil.bags import Clock, CommandTrack, OdometryTrack, open_bag
+from sil.errors import SilError
+
+Align = Literal["first-pose", "none"]
+REPLAY_MODE = "REPLAY"
+"""The mode the synthetic vehicle reports and the safety monitor expects."""
+COMMAND_HOLD = 0.5
+"""A recorded command counts as in force for this long after it was published (s)."""
+DETERMINISM_TOLERANCE = 1e-6
+BUNDLE_NOTICE = "bundle"
+"""Reason of the notice event naming the bundle a record was made with ("<path> manifest sha256 <hex>")."""
+
+F64 = npt.NDArray[np.float64]
+_SHA256 = re.compile(r"\b[0-9a-f]{64}\b")
+
+
+class ReplayError(SilError):
+    """A bag that cannot be replayed (no usable stamps, nothing to replay); the CLI exits 2."""
+
+
+@dataclass(frozen=True)
+class RecordedCommands:
+    topic: str
+    msgtype: str
+    t: F64
+    """Seconds on the replay's time axis."""
+    v: F64
+    omega: F64
+
+
+@dataclass(frozen=True)
+class RecordedTicks:
+    """The ticks of a vcrl flight record (its /vcrl/diagnostics): when they ran and what the runtime did."""
+
+    t: F64
+    """Seconds on the replay's time axis (the tick's bag time)."""
+    state: tuple[str, ...]
+    subtask: tuple[str | None, ...]
+    obs: tuple[tuple[float, ...] | None, ...]
+    """The observation the policy got (None when no policy ran)."""
+    command: tuple[tuple[float, float], ...]
+    """(v, omega) sent, zero when stopped."""
+    events: tuple[tuple[float, str, str], ...]
+    """(time s, reason, detail) of the record's state transitions, to explain a divergence."""
+    bundle_sha256: str | None = None
+    """The bundle the record says it was made with (a `BUNDLE_NOTICE` event), if it says."""
+
+
+@dataclass(frozen=True)
+class ReplayInput:
+    source: Path
+    bag_format: str
+    odom_topic: str
+    clock: Clock
+    origin_ns: int
+    """Stamp (ns, on `clock`) of the first odometry message: time 0 of the replay."""
+    transform: FrameTransform
+    """The site frame's pose in the bag's odometry frame (identity without alignment)."""
+    poses: Poses
+    """Odometry in the site frame, t in seconds from the first message."""
+    commands: RecordedCommands | None
+    ticks: RecordedTicks | None
+    """Present when the bag is a vcrl flight record."""
+    warnings: tuple[str, ...] = field(default=())
+
+
+def _relative_seconds(stamps_ns: npt.NDArray[np.int64], origin_ns: int) -> F64:
+    # Integer difference first (epoch nanoseconds do not fit a double exactly), then a correctly rounded
+    # division, so a stamp of exactly k / rate s lands on the same double as tick k.
+    return np.asarray(stamps_ns - origin_ns, dtype=np.float64) / 1e9
+
+
+def _odometry_times(track: OdometryTrack, clock: Clock, warnings: list[str]) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.intp]]:
+    """The stamps on `clock` and the order to replay the messages in (stable by stamp)."""
+    stamps = track.stamps_ns(clock)
+    if clock == "header" and len(stamps) > 1 and not np.any(stamps != stamps[0]):
+        msg = (
+            f"{track.topic}: every header stamp is {int(stamps[0])} ns (the publisher does not stamp its "
+            "messages); use --clock receive"
+        )
+        raise ReplayError(msg)
+    order = np.argsort(stamps, kind="stable")
+    backwards = int(np.count_nonzero(np.diff(stamps) < 0))
+    if backwards:
+        warnings.append(f"{track.topic}: {backwards} message(s) stamped earlier than the one before; replayed in stamp order")
+    return stamps[order], order
+
+
+def _command_times(
+    commands: CommandTrack, track: OdometryTrack, clock: Clock, origin_ns: int, warnings: list[str]
+) -> F64:
+    if clock == "receive":
+        return _relative_seconds(commands.log_ns, origin_ns)
+    if commands.header_ns is not None and np.any(commands.header_ns != 0):
+        return _relative_seconds(commands.header_ns, origin_ns)
+    if np.array_equal(track.header_ns, track.log_ns):  # one clock (a vcrl flight record)
+        return _relative_seconds(commands.log_ns, origin_ns)
+    # A plain Twist has no stamp: put its log time on the header clock by the odometry's offset.
+    offset = int(np.median(track.header_ns - track.log_ns))
+    warnings.append(
+        f"{commands.topic}: {commands.msgtype} has no header stamp; its log times are moved onto the "
+        f"header clock by the odometry's median offset ({offset * 1e-9:+.6f} s)"
+    )
+    return _relative_seconds(commands.log_ns + offset, origin_ns)
+
+
+def _recorded_ticks(bag: Any, origin_ns: int) -> RecordedTicks | None:
+    """The record's ticks, when the bag is a vcrl flight record (it has /vcrl/diagnostics)."""
+    topic = bag.topics.get(DIAGNOSTICS_TOPIC)
+    if topic is None or topic.msgtype != STRING_TYPE:
+        return None
+    rows = bag.strings(DIAGNOSTICS_TOPIC)
+    if not rows:
+        return None
+    states: list[str] = []
+    subtasks: list[str | None] = []
+    observations: list[tuple[float, ...] | None] = []
+    commands: list[tuple[float, float]] = []
+    for n, row in enumerate(rows):
+        try:
+            values = json.loads(row.data)
+            state, subtask, obs, command = values["state"], values["subtask"], values["obs"], values["command"]
+            observations.append(None if obs is None else tuple(float(o) for o in obs))
+            commands.append((float(command[0]), float(command[1])))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError, IndexError) as exc:
+            msg = (
+                f"{bag.path}: {DIAGNOSTICS_TOPIC} message {n}: expected a JSON object with state, subtask, obs and "
+                f"command (runtime.record.DIAGNOSTICS_FIELDS), got {row.data[:120]!r}"
+            )
+            raise ReplayError(msg) from exc
+        states.append(str(state))
+        subtasks.append(None if subtask is None else str(subtask))
+    events: list[tuple[float, str, str]] = []
+    bundle_sha256 = None
+    if EVENTS_TOPIC in bag.topics and bag.topics[EVENTS_TOPIC].msgtype == STRING_TYPE:
+        for row in bag.strings(EVENTS_TOPIC):
+            try:
+                event = json.loads(row.data)
+            except json.JSONDecodeError:
+                continue  # only used to explain a divergence; assess reports a bad event
+            if not isinstance(event, dict):
+                continue
+            if event.get("to"):
+                events.append(((row.log_ns - origin_ns) / 1e9, str(event.get("reason")), str(event.get("detail"))))
+            elif event.get("reason") == BUNDLE_NOTICE and (found := _SHA256.search(str(event.get("detail")))):
+                bundle_sha256 = found.group(0)
+    t = _relative_seconds(np.array([row.log_ns for row in rows], dtype=np.int64), origin_ns)
+    return RecordedTicks(
+        t, tuple(states), tuple(subtasks), tuple(observations), tuple(commands), tuple(events), bundle_sha256
+    )
+
+
+def prepare_replay(
+    bag_path: str | Path,
+    initial: Pose,
+    *,
+    odom_topic: str | None = None,
+    cmd_topic: str | None = None,
+    clock: Clock = "header",
+    align: Align = "none",
+) -> ReplayInput:
+    """Read what a replay needs from a bag; `initial` is the mission's initial pose (for alignment)."""
+    warnings: list[str] = []
+    with open_bag(bag_path) as bag:
+        warnings += bag.warnings
+        topic = bag.find_odometry_topic(odom_topic)
+        track = bag.odometry(topic)
+        command_topic, why_not = bag.find_command_topic(cmd_topic)
+        if command_topic is None and why_not and "several" in why_not:
+            warnings.append(f"{bag.path}: {why_not}; recorded commands not compared")
+        stamps, order = _odometry_times(track, clock, warnings)
+        origin_ns = int(stamps[0])
+        t = _relative_seconds(stamps, origin_ns)
+        x, y, psi = track.x[order], track.y[order], track.psi[order]
+        poses = Poses(t, x, y, psi, track.v[order], track.omega[order])
+        transform = IDENTITY
+        if align == "first-pose":
+            transform = first_pose_alignment(float(x[0]), float(y[0]), float(psi[0]), initial)
+            poses = poses.transformed(transform)
+        commands = None
+        if command_topic is not None:
+            recorded = bag.commands(command_topic)
+            if len(recorded):
+                commands = RecordedCommands(
+                    command_topic, recorded.msgtype,
+                    _command_times(recorded, track, clock, origin_ns, warnings), recorded.v, recorded.omega,
+                )
+        ticks = _recorded_ticks(bag, origin_ns)
+        if ticks is not None and clock == "header" and not np.array_equal(track.header_ns, track.log_ns):
+            msg = f"{bag.path}: a flight record whose {topic} header stamps differ from its bag times; use --clock receive"
+            raise ReplayError(msg)
+        bag_format = bag.format
+    return ReplayInput(
+        Path(bag_path), bag_format, topic, clock, origin_ns, transform, poses, commands, ticks, tuple(warnings)
+    )
+
+
+class BagTelemetry:
+    """The loop's `TelemetrySource` over a bag: odometry released by bag time, a synthetic vehicle.
+
+    The vehicle is ready (in `REPLAY_MODE`, armed, heartbeat now) unless told
+    otherwise with `advance(now, ready=False)`: a bag holds no heartbeat.
+    """
+
+    def __init__(self, poses: Poses) -> None:
+        self._t = poses.t.tolist()
+        self._columns = list(zip(poses.x.tolist(), poses.y.tolist(), poses.psi.tolist(), poses.v.tolist(),
+                                 poses.omega.tolist(), strict=True))
+        self._next = 0
+        self._latest: Telemetry | None = None
+        self._vehicle: VehicleStatus | None = None
+        self.released = 0
+
+    def advance(self, now: float, *, ready: bool = True) -> None:
+        """Release every message stamped at or before `now`; the vehicle's heartbeat is `now`."""
+        n = len(self._t)
+        i = self._next
+        while i < n and self._t[i] <= now:
+            i += 1
+        if i != self._next:
+            stamp = self._t[i - 1]
+            self._latest = Telemetry(stamp, stamp, *self._columns[i - 1])
+            self.released += i - self._next
+            self._next = i
+        self._vehicle = VehicleStatus(now, REPLAY_MODE if ready else "HOLD", ready, 1, 1, 0)
+
+    def latest(self) -> Telemetry | None:
+        return self._latest
+
+    def vehicle(self) -> VehicleStatus | None:
+        return self._vehicle
+
+
+class CommandLog:
+    """The loop's `CommandSink` in a replay: keeps what would have been sent (stop = zero)."""
+
+    def __init__(self) -> None:
+        self.t: list[float] = []
+        self.v: list[float] = []
+        self.omega: list[float] = []
+
+    def send(self, stamp: float, v: float, omega: float) -> None:
+        self.t.append(stamp)
+        self.v.append(v)
+        self.omega.append(omega)
+
+    def stop(self, stamp: float) -> None:
+        self.send(stamp, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Difference:
+    ticks: int
+    rms_v: float
+    rms_omega: float
+    max_v: float
+    max_omega: float
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {"ticks": self.ticks, "rms_v": self.rms_v, "rms_omega": self.rms_omega,
+                "max_v": self.max_v, "max_omega": self.max_omega}
+
+
+def _difference(dv: F64, domega: F64) -> Difference:
+    if len(dv) == 0:
+        return Difference(0, math.nan, math.nan, math.nan, math.nan)
+    return Difference(
+        len(dv), float(np.sqrt(np.mean(dv**2))), float(np.sqrt(np.mean(domega**2))),
+        float(np.max(np.abs(dv))), float(np.max(np.abs(domega))),
+    )
+
+
+@dataclass(frozen=True)
+class CommandComparison:
+    """Recorded minus replayed commands at the replay's ticks (recorded held up to COMMAND_HOLD s)."""
+
+    topic: str
+    overall: Difference
+    per_subtask: dict[str, Difference]
+    """By the replay's active subtask at the tick ("-" when none ran)."""
+    over_time: list[tuple[float, Difference]]
+    """(window start s, difference) over consecutive 1 s windows."""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "topic": self.topic,
+            "overall": self.overall.as_dict(),
+            "per_subtask": {k: d.as_dict() for k, d in self.per_subtask.items()},
+            "over_time": [{"t": t, **d.as_dict()} for t, d in self.over_time],
+        }
+
+
+def compare_commands(
+    recorded: RecordedCommands, t: F64, v: F64, omega: F64, subtasks: Sequence[str | None], window: float = 1.0
+) -> CommandComparison:
+    """Compare replayed commands (v, omega at ticks t) with the recorded ones in force at each tick."""
+    k = np.searchsorted(recorded.t, t, side="right") - 1
+    held = (k >= 0) & (t - recorded.t[np.maximum(k, 0)] <= COMMAND_HOLD)
+    k = np.maximum(k, 0)
+    dv = np.where(held, recorded.v[k] - v, np.nan)
+    domega = np.where(held, recorded.omega[k] - omega, np.nan)
+    per: dict[str, list[int]] = {}
+    for i, subtask in enumerate(subtasks):
+        if held[i]:
+            per.setdefault(subtask or "-", []).append(i)
+    over_time = []
+    if len(t):
+        bins = np.floor(t / window).astype(np.int64)
+        for b in np.unique(bins[held]):
+            mask = held & (bins == b)
+            over_time.append((float(b * window), _difference(dv[mask], domega[mask])))
+    return CommandComparison(
+        recorded.topic,
+        _difference(dv[held], domega[held]),
+        {name: _difference(dv[idx], domega[idx]) for name, idx in per.items()},
+        over_time,
+    )
+
+
+@dataclass(frozen=True)
+class Divergence:
+    tick: int
+    t: float
+    reason: str
+    """One line: what differs (state, subtask, distance, heading error, command) and the two values."""
+
+
+@dataclass(frozen=True)
+class Determinism:
+    ticks: int
+    """Ticks compared."""
+    max_command_difference: float
+    first_divergence: Divergence | None
+    bundle_note: str | None = None
+    """Set when the record names another bundle than the one replayed."""
+
+    @property
+    def reproduced(self) -> bool:
+        return self.first_divergence is None
+
+    def as_dict(self) -> dict[str, Any]:
+        d = self.first_divergence
+        return {
+            "ticks": self.ticks,
+            "reproduced": self.reproduced,
+            "max_command_difference": self.max_command_difference,
+            "first_divergence": None if d is None else {"tick": d.tick, "t": d.t, "reason": d.reason},
+            "bundle_note": self.bundle_note,
+        }
+
+
+def _explain(recorded: RecordedTicks, i: int) -> str:
+    """What the record says happened at tick i (its transition then), for a divergence report."""
+    t = recorded.t[i]
+    previous = recorded.t[i - 1] if i else -math.inf
+    said = [f"{reason}: {detail}" for when, reason, detail in recorded.events if previous < when <= t + 1e-9]
+    return f"; the record's event: {said[0]}" if said else ""
+
+
+def check_determinism(
+    recorded: RecordedTicks, outputs: Sequence[TickOutput], v: F64, omega: F64, bundle_sha256: str,
+    tolerance: float = DETERMINISM_TOLERANCE,
+) -> Determinism:
+    """Tick by tick: the replay against the record, naming the first difference and why."""
+    note = None
+    if recorded.bundle_sha256 is not None and recorded.bundle_sha256 != bundle_sha256:
+        note = f"the record was made with bundle manifest sha256 {recorded.bundle_sha256}, replayed with {bundle_sha256}"
+    n = min(len(recorded.t), len(outputs))
+    worst = 0.0
+    first: Divergence | None = None
+    for i in range(n):
+        out = outputs[i]
+        gap = max(abs(recorded.command[i][0] - v[i]), abs(recorded.command[i][1] - omega[i]))
+        worst = max(worst, gap)
+        if first is not None:
+            continue
+        why = ""
+        obs = recorded.obs[i]
+        if out.state.value != recorded.state[i]:
+            why = f"state {recorded.state[i]} in the record, {out.state.value} in the replay"
+        elif out.subtask != recorded.subtask[i]:
+            why = f"subtask {recorded.subtask[i]} in the record, {out.subtask} in the replay"
+        elif (obs is None) != (out.obs is None):
+            why = f"observation {'none' if obs is None else 'present'} in the record, {'none' if out.obs is None else 'present'} in the replay"
+        elif obs is not None and out.obs is not None and float(np.max(np.abs(np.asarray(obs) - out.obs))) > tolerance:
+            k = int(np.argmax(np.abs(np.asarray(obs) - out.obs)))
+            why = (
+                f"different observation: {OBS_NAMES[k]} {obs[k]:.9g} in the record, {float(out.obs[k]):.9g} in the "
+                "replay (different odometry reached the tick)"
+            )
+        elif gap > tolerance:
+            why = (
+                f"command ({recorded.command[i][0]:.9g}, {recorded.command[i][1]:.9g}) in the record, "
+                f"({v[i]:.9g}, {omega[i]:.9g}) in the replay from the same observation (a different policy or bundle?)"
+            )
+        if why:
+            first = Divergence(i, float(recorded.t[i]), why + _explain(recorded, i) + (f"; {note}" if note else ""))
+    if first is None and len(recorded.t) != len(outputs):
+        first = Divergence(
+            n, float(recorded.t[n - 1]) if n else 0.0, f"the record has {len(recorded.t)} ticks, the replay {len(outputs)}"
+        )
+    return Determinism(n, worst, first, note)
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    input: ReplayInput
+    t: F64
+    """Tick times (s from the first odometry message)."""
+    v: F64
+    omega: F64
+    """Commands the runtime would have sent at each tick (0 when it stopped the robot)."""
+    subtask: tuple[str | None, ...]
+    state: tuple[str, ...]
+    outputs: tuple[TickOutput, ...]
+    events: tuple[dict[str, object], ...]
+    final_state: MissionState
+    result_reason: str
+    outcomes: tuple[Any, ...]
+    """`runtime.mission.SubtaskOutcome` of each attempt."""
+    telemetry_used: int
+    """Odometry messages released to the runtime."""
+    comparison: CommandComparison | None
+    determinism: Determinism | None
+    timings: dict[str, object]
+
+
+def tick_times(inp: ReplayInput, rate_hz: float) -> F64:
+    """The replay's ticks: the record's own for a flight record, else k / rate over the bag."""
+    if inp.ticks is not None:
+        return inp.ticks.t
+    end = float(inp.poses.t[-1])
+    count = math.floor(end * rate_hz + 1e-9) + 1
+    return np.arange(count, dtype=np.float64) / rate_hz
+
+
+def replay(
+    inp: ReplayInput,
+    bundle: Any,
+    *,
+    recorder: TickRecorder | None = None,
+    stale_after: float = 0.1,
+    on_tick: Callable[[float, TickOutput], None] | None = None,
+) -> ReplayResult:
+    """Drive the runtime's tick over the bag (see the module docstring).
+
+    A plain bag is replayed until the mission ends or the odometry does; a flight
+    record over all its ticks. Its vehicle inputs, which a record does not hold,
+    follow what it did: the vehicle counts as not ready where the record waited for
+    the vehicle, and the operator's stop comes where the record was aborted.
+    """
+    timings = TickTimings()
+    mission = build_mission(bundle, timings, MissionConfig())
+    safety = SafetyMonitor(SafetyConfig(expected_mode=REPLAY_MODE, stale_after=stale_after))
+    source = BagTelemetry(inp.poses)
+    sink = CommandLog()
+    tick = ControlTick(mission, safety, source, sink, timings, recorder)
+    outputs: list[TickOutput] = []
+    recorded = inp.ticks
+    for i, now in enumerate(tick_times(inp, bundle.control_hz).tolist()):
+        state = recorded.state[i] if recorded is not None else None
+        source.advance(now, ready=state != MissionState.WAITING_FOR_VEHICLE.value)
+        if state == MissionState.ABORTED.value and not mission.state.terminal:
+            out = tick.abort(now, "operator stop (as in the record)")
+        else:
+            out = tick(now)
+        outputs.append(out)
+        if on_tick is not None:
+            on_tick(now, out)
+        if recorded is None and out.state.terminal:
+            break
+    t = np.asarray(sink.t, dtype=np.float64)
+    v = np.asarray(sink.v, dtype=np.float64)
+    omega = np.asarray(sink.omega, dtype=np.float64)
+    subtasks = tuple(o.subtask if o.state is MissionState.EXECUTING else None for o in outputs)
+    comparison = None
+    if inp.commands is not None and recorded is None:
+        comparison = compare_commands(inp.commands, t, v, omega, subtasks)
+    return ReplayResult(
+        input=inp, t=t, v=v, omega=omega, subtask=subtasks, state=tuple(o.state.value for o in outputs),
+        outputs=tuple(outputs), events=tuple(e.as_dict() for o in outputs for e in o.events),
+        final_state=mission.state, result_reason=mission.result_reason, outcomes=tuple(mission.outcomes),
+        telemetry_used=source.released, comparison=comparison,
+        determinism=None if recorded is None else check_determinism(recorded, outputs, v, omega, bundle_digest(bundle)),
+        timings=timings.as_dict(),
+    )
+
+
+def bundle_digest(bundle: Any) -> str:
+    """sha256 of the bundle's canonical manifest (which holds every model's sha256)."""
+    return hashlib.sha256(bundle.manifest.dumps().encode("utf-8")).hexdigest()
+
+
+def report(result: ReplayResult, bundle: Any) -> dict[str, Any]:
+    """The replay as one JSON-able summary (what `vcrl replay --json` prints)."""
+    inp = result.input
+    return {
+        "bag": str(inp.source),
+        "format": inp.bag_format,
+        "odom_topic": inp.odom_topic,
+        "odometry_messages": len(inp.poses),
+        "duration_s": float(inp.poses.t[-1]),
+        "clock": inp.clock,
+        "origin_ns": inp.origin_ns,
+        "alignment": {"x": inp.transform.x, "y": inp.transform.y, "yaw": inp.transform.yaw},
+        "bundle": str(bundle.source),
+        "bundle_sha256": bundle_digest(bundle),
+        "rate_hz": bundle.control_hz,
+        "ticks": len(result.t),
+        "telemetry_used": result.telemetry_used,
+        "final_state": result.final_state.value,
+        "reason": result.result_reason,
+        "attempts": [o._asdict() for o in result.outcomes],
+        "events": list(result.events),
+        "commands": None if result.comparison is None else result.comparison.as_dict(),
+        "determinism": None if result.determinism is None else result.determinism.as_dict(),
+        "warnings": list(inp.warnings),
+        "timings": result.timings,
+    }
+
+
+class _ShiftedRecorder:
+    """A `TickRecorder` that writes replay times (s from the bag's first message) as the bag's own times."""
+
+    def __init__(self, recorder: Any, origin: float) -> None:
+        self._recorder = recorder
+        self._origin = origin
+
+    def odom(self, stamp: float, x: float, y: float, psi: float, v: float, omega: float) -> None:
+        self._recorder.odom(self._origin + stamp, x, y, psi, v, omega)
+
+    def command(self, stamp: float, v: float, omega: float) -> None:
+        self._recorder.command(self._origin + stamp, v, omega)
+
+    def event(self, stamp: float, event: dict[str, object]) -> None:
+        self._recorder.event(self._origin + stamp, event)
+
+    def diagnostics(self, stamp: float, values: dict[str, object]) -> None:
+        self._recorder.diagnostics(self._origin + stamp, values)
+
+    def close(self) -> Any:
+        return self._recorder.close()
+
+
+def replay_record_path(out: str | Path) -> Path:
+    """The flight record directory for `--out`: `run.mcap` means the rosbag2 directory `run/` (holding run.mcap)."""
+    out = Path(out)
+    return out.with_suffix("") if out.suffix == ".mcap" else out
+
+
+def open_replay_record(out: str | Path, inp: ReplayInput, bundle: Any) -> _ShiftedRecorder:
+    """A runtime `FlightRecorder` for the replay's output, stamped on the input bag's clock.
+
+    The replay's output is a flight record like the daemon's: /odom (the odometry the
+    runtime used, in the site frame), /cmd_vel, /vcrl/events, /vcrl/diagnostics.
+    """
+    from runtime.record import FlightRecorder
+
+    # Replays run far faster than real time: a queue for every message of a long bag, drops reported.
+    recorder = FlightRecorder(replay_record_path(out), queue_size=1 << 22)
+    recorder.open()
+    shifted = _ShiftedRecorder(recorder, inp.origin_ns / 1e9)
+    # Provenance, in the shape of the daemon's notices (no from/to state).
+    notice = {"from": None, "to": None, "subtask": None}
+    shifted.event(0.0, {**notice, "reason": "replay", "detail": f"replay of {inp.source} ({inp.odom_topic}, clock {inp.clock})"})
+    shifted.event(0.0, {**notice, "reason": BUNDLE_NOTICE, "detail": f"{bundle.source} manifest sha256 {bundle_digest(bundle)}"})
+    return shifted

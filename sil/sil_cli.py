@@ -1,0 +1,163 @@
+"""`vcrl sil`: run a bundle in software-in-the-loop N times, with faults, and assess it.
+
+Imports only the standard library at module level; the harness is imported by the handler.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+DESCRIPTION = """\
+Run the bundle's mission in SIL: for each run, `vcrl sil-vehicle` (pybullet Husky behind an
+ArduPilot Rover or PX4 personality) and the unmodified onboard daemon `vcrl run` as separate
+processes talking MAVLink over UDP on 127.0.0.1, the start pose sampled uniformly from the
+first subtask's entry region. Reports per run and overall: success, time, per-subtask outcomes
+(successes/trials, failure causes), tick statistics, latency and the flight records, and writes
+D/outcomes.json (the format `vcrl plan --outcomes` / `vcrl train --outcomes` read) and D/sil.json.
+
+Faults (--faults, T s after the mission started executing, D s long): freeze@T+D, stuck@T+D,
+nan@T+D, cut@T+D, loss@T+D=P, mode@T[+D]=NAME (switched back after D), kill@T (kill -9 of the
+daemon). For each: stop latency (fault to the first zero command at the vehicle), stale commands
+(must be 0), whether the record survived. --faults-matrix runs every class once.
+
+Exit codes: without faults 0 when the success rate meets the bundle's threshold (1 - delta),
+with faults 0 when every fault's safety checks hold; 1 otherwise; 2 bad input; 3 the harness
+could not run (a child would not start or died); 128+N stopped by signal N."""
+
+EXAMPLE = """\
+examples:
+  vcrl sil bundles/warthog --runs 20
+  vcrl sil bundles/warthog --faults freeze@2+1,kill@6 --record-dir sil-faults
+  vcrl sil bundles/warthog --faults-matrix --json"""
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "sil",
+        help="run a bundle in software-in-the-loop (pybullet vehicle + onboard daemon), with fault injection",
+        description=DESCRIPTION,
+        epilog=EXAMPLE,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("bundle", type=Path, metavar="BUNDLE", help="bundle directory or archive")
+    parser.add_argument("--mission", type=Path, metavar="M",
+                        help="the mission YAML the bundle was made from (default: missions/<name>.yaml, checked by sha256)")
+    parser.add_argument("--runs", type=int, default=1, metavar="N", help="runs of the mission (default 1)")
+    parser.add_argument("--faults", default="", metavar="SPEC[,SPEC...]", help="faults injected into every run")
+    parser.add_argument("--faults-matrix", action="store_true",
+                        help="one run per fault class (plus a freeze under --on-stale pause), from the entry centre; "
+                        "replaces --runs/--faults")
+    parser.add_argument("--record-dir", type=Path, metavar="D",
+                        help="records, logs, outcomes.json and sil.json (default: sil-YYYYmmdd-HHMMSS; must be empty)")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON instead of tables")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of run 1 (run k uses S + k - 1; default 0)")
+    parser.add_argument("--noise", default="default", metavar="SPEC",
+                        help="vehicle estimator noise: default, none or key=value,... (see vcrl sil-vehicle)")
+    parser.add_argument("--latency-ms", metavar="A[,B]", help="vehicle link latency (see vcrl sil-vehicle)")
+    parser.add_argument("--jitter-ms", metavar="A[,B]", help="vehicle link jitter")
+    parser.add_argument("--loss", metavar="A[,B]", help="vehicle link loss probability")
+    parser.add_argument("--personality", choices=("ardupilot", "px4"), default="ardupilot",
+                        help="autopilot of the vehicle and profile of the daemon (default ardupilot)")
+    parser.add_argument("--stale-ms", type=float, default=100.0, metavar="MS", help="the daemon's --stale-ms (default 100)")
+    parser.add_argument("--on-stale", choices=("fault", "pause"), default="fault", help="the daemon's --on-stale")
+    parser.add_argument("--max-wait", type=float, default=20.0, metavar="S", help="the daemon's --max-wait (default 20)")
+    parser.add_argument("--start", choices=("sample", "centre"), default="sample",
+                        help="start pose: uniform over the first entry region (default) or its centre")
+    parser.add_argument("--plot", action="store_true", help="also draw Figure 3 of the runs to D/runs.png")
+    parser.set_defaults(func=handle)
+
+
+def handle(args: argparse.Namespace) -> int:
+    from runtime.errors import VcrlError
+    from sil import harness
+    from sil.errors import SilError
+
+    config = _config(args)
+    previous = harness.install_signal_handlers()
+    try:
+        matrix = harness.matrix_cases(config.personality) if args.faults_matrix else ()
+        report = harness.run_harness(harness.matrix_config(config) if args.faults_matrix else config,
+                                     matrix=matrix, progress=_progress)
+        tree = harness.write_report(report)
+        if args.plot:
+            harness.plot_report(report, config.record_dir / "runs.png")
+    except harness.HarnessInterrupted as exc:
+        print(f"vcrl sil: {exc} received: children stopped, records in {config.record_dir}", file=sys.stderr)
+        return 128 + exc.signum
+    except VcrlError as exc:
+        raise SilError(str(exc)) from exc
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    if args.json:
+        print(json.dumps(tree, indent=2))
+    else:
+        print(harness.format_report(report))
+    return 0 if report.passed() else 1
+
+
+def _progress(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from runtime.bundle import load_bundle
+    from runtime.errors import VcrlError
+    from sil import harness
+    from sil.autopilot import PERSONALITIES
+    from sil.errors import SilError
+    from sil.estimator import parse_noise
+    from sil.netem import parse_pair
+
+    if args.runs < 1:
+        msg = f"--runs: expected a number of runs >= 1, got {args.runs}"
+        raise SilError(msg)
+    for option, value in (("--stale-ms", args.stale_ms), ("--max-wait", args.max_wait)):
+        if not (math.isfinite(value) and value > 0.0):
+            msg = f"{option}: expected a finite number > 0, got {value:g}"
+            raise SilError(msg)
+    parse_noise(args.noise)
+    faults = harness.parse_fault_plans(args.faults)
+    modes = PERSONALITIES[args.personality].modes
+    for plan in faults:
+        if plan.kind == "mode" and plan.value not in modes:
+            msg = f"--faults {plan.spec}: value: expected a {args.personality} mode ({', '.join(modes)}), got {plan.value!r}"
+            raise SilError(msg)
+    try:
+        bundle = load_bundle(args.bundle)
+    except VcrlError as exc:
+        raise SilError(str(exc)) from exc
+    root = Path(harness.__file__).resolve().parents[1]
+    mission = harness.find_mission(bundle, args.mission, [Path.cwd() / "missions", root / "missions"])
+    record_dir = args.record_dir or Path(time.strftime("sil-%Y%m%d-%H%M%S"))
+    if record_dir.exists() and (not record_dir.is_dir() or any(record_dir.iterdir())):
+        msg = f"--record-dir {record_dir}: expected a new or empty directory, got an existing non-empty one"
+        raise SilError(msg)
+    record_dir.mkdir(parents=True, exist_ok=True)
+    link: list[str] = []
+    for option, value in (("--latency-ms", args.latency_ms), ("--jitter-ms", args.jitter_ms), ("--loss", args.loss)):
+        if value is not None:
+            parse_pair(value, option, high=1.0 if option == "--loss" else math.inf)
+            link += [option, value]
+    return harness.HarnessConfig(
+        bundle=args.bundle.resolve(),
+        mission=mission.resolve(),
+        record_dir=record_dir.resolve(),
+        runs=args.runs,
+        faults=faults,
+        seed=args.seed,
+        noise=args.noise,
+        personality=args.personality,
+        stale_ms=args.stale_ms,
+        on_stale=args.on_stale,
+        max_wait=args.max_wait,
+        start=args.start,
+        link=tuple(link),
+    )

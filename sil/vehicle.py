@@ -1,0 +1,520 @@
+"""The SIL vehicle: a pybullet Husky behind an autopilot that speaks MAVLink over UDP.
+
+`Vehicle` runs one physics step at a time: link I/O through the impairment delay
+lines, the autopilot (ArduPilot Rover or PX4 on the wire, see `sil.autopilot`), the
+state estimator, the skid-steer drive controller, the physics, the truth log and
+the fault board. `Vehicle.run()` paces the steps to the wall clock.
+
+Time: the vehicle's clock is simulated time, `steps / physics_hz`; the autopilot's
+time_boot_ms, stream intervals, timeouts, link delays and fault times all run on it.
+`run()` keeps it in step with the wall clock (x `speedup`): when a step's work
+ends early the loop sleeps; when it falls behind it runs the next steps without
+sleeping, and past `MAX_LAG` it gives up catching up (a "slip", counted).
+
+Faster than real time (`speedup > 1`) is for tests of the vehicle alone: everything
+the vehicle does stays consistent on its own clock, and a peer that reads time from
+the vehicle's messages (time_boot_ms) sees correct timing; but a peer that runs on
+the wall clock, like the onboard daemon at 80 Hz, sees its own rates divided by the
+speedup on the vehicle's clock. Closed-loop runs with the daemon use speedup 1.
+
+The control socket (JSON over UDP on 127.0.0.1, one request per datagram, one
+reply to its sender): `{"op": "status"}`, `{"op": "fault", "kind": ..., "at": ...,
+"duration": ..., "value": ...}` (see `sil.faults`), `{"op": "stop"}`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import random
+import socket
+import time
+from array import array
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from runtime.spec import Mission, Pose
+from sil.autopilot import PERSONALITIES, Autopilot, MotionCommand, geodesy_for
+from sil.drive import DriveLimits, SkidSteerDrive
+from sil.errors import SilError
+from sil.estimator import Estimate, Estimator, NoiseSpec
+from sil.faults import FaultBoard, FaultRecord, FaultSpec, make_fault
+from sil.netem import DelayLine, Impairment
+from sil.truth import TruthLog, finite
+from sil.world import PHYSICS_HZ, TrueState, World
+
+MAX_LAG = 0.25
+"""How far (s of wall clock) the loop may fall behind before it stops catching up."""
+MAX_DATAGRAM = 65535
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A UDP endpoint: the vehicle listens on it (replying to whoever sent last) or sends to it."""
+
+    host: str
+    port: int
+    listen: bool
+
+    def __str__(self) -> str:
+        return f"udp:{self.host}:{self.port}"
+
+
+def parse_endpoint(text: str, listen: bool, option: str) -> Endpoint:
+    """`udp:HOST:PORT` (port 0 to listen on any free port)."""
+    scheme, _, rest = text.partition(":")
+    host, _, port_text = rest.rpartition(":")
+    try:
+        port = int(port_text)
+    except ValueError:
+        port = -1
+    if scheme != "udp" or not host or not 0 <= port <= 65535 or (port == 0 and not listen):
+        msg = f"{option}: expected udp:HOST:PORT, got {text!r}"
+        raise SilError(msg)
+    return Endpoint(host, port, listen)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    mission: Mission
+    endpoint: Endpoint
+    personality: str = "ardupilot"
+    spawn: Pose | None = None
+    """Start pose in the site frame; None for the mission's task.initial."""
+    noise: NoiseSpec = field(default_factory=NoiseSpec)
+    to_runtime: Impairment = field(default_factory=Impairment)
+    to_vehicle: Impairment = field(default_factory=Impairment)
+    faults: tuple[FaultSpec, ...] = ()
+    truth_log: Path | None = None
+    truth_hz: float = 50.0
+    control_port: int | None = None
+    """Port of the JSON control socket on 127.0.0.1 (0: any free one; None: no socket)."""
+    duration: float | None = None
+    """Stop after this much vehicle time (s); None runs until stopped."""
+    speedup: float = 1.0
+    physics_hz: float = PHYSICS_HZ
+    ekf_delay: float = 1.0
+    """Vehicle time until the EKF has an origin (s): no position, GUIDED or arming before."""
+    ekf_origin: str = "site"
+    """`site`: the EKF origin is the site origin (as if set from the mission's anchor);
+    `spawn`: it is where the vehicle booted, as on a real autopilot."""
+    params: Mapping[str, float] = field(default_factory=dict)
+    seed: int = 0
+    system_id: int = 1
+    component_id: int = 1
+
+
+class LoopTiming:
+    """Per-step work time against the step budget (the real-time margin)."""
+
+    def __init__(self, budget: float) -> None:
+        self.budget = budget
+        self.work = array("d")
+        self.total = 0.0
+        self.overruns = 0
+        self.max_lag = 0.0
+        self.slips = 0
+
+    def add(self, work: float) -> None:
+        self.work.append(work)
+        self.total += work
+        if work > self.budget:
+            self.overruns += 1
+
+    def summary(self, full: bool = True) -> dict[str, Any]:
+        n = len(self.work)
+        out: dict[str, Any] = {
+            "steps": n,
+            "budget_ms": self.budget * 1e3,
+            "work_mean_ms": self.total / n * 1e3 if n else None,
+            "margin": 1.0 - self.total / n / self.budget if n else None,
+            "overruns": self.overruns,
+            "max_lag_ms": self.max_lag * 1e3,
+            "slips": self.slips,
+        }
+        if full and n:
+            ordered = sorted(self.work)
+            out["work_p50_ms"] = ordered[n // 2] * 1e3
+            out["work_p99_ms"] = ordered[min(n - 1, int(n * 0.99))] * 1e3
+            out["work_max_ms"] = ordered[-1] * 1e3
+        return out
+
+
+class Vehicle:
+    def __init__(self, config: VehicleConfig) -> None:
+        self.config = config
+        mission = config.mission
+        self.spawn = config.spawn if config.spawn is not None else mission.task.initial
+        if config.personality not in PERSONALITIES:
+            msg = f"--personality: expected one of {', '.join(PERSONALITIES)}, got {config.personality!r}"
+            raise SilError(msg)
+        if not (math.isfinite(config.speedup) and config.speedup > 0.0):
+            msg = f"--speedup: expected a number > 0, got {config.speedup!r}"
+            raise SilError(msg)
+        anchor = mission.site.anchor
+        geodesy = geodesy_for(
+            None if anchor is None else (anchor.latitude, anchor.longitude, anchor.altitude, anchor.rotation),
+            (self.spawn.x, self.spawn.y) if config.ekf_origin == "spawn" else None,
+        )
+        self.autopilot: Autopilot = PERSONALITIES[config.personality](
+            system_id=config.system_id,
+            component_id=config.component_id,
+            geodesy=geodesy,
+            noise=config.noise,
+            ekf_delay=config.ekf_delay,
+            params=config.params,
+        )
+        for spec in config.faults:
+            if spec.kind == "mode" and spec.value not in self.autopilot.modes:
+                msg = f"--fault: mode: expected one of {', '.join(self.autopilot.modes)}, got {spec.value!r}"
+                raise SilError(msg)
+        self.world = World(mission, self.spawn, physics_hz=config.physics_hz)
+        accel, decel, rate_max, rate_accel = self.autopilot.drive_limits()
+        self.drive = SkidSteerDrive(
+            self.world.wheel_radius, self.world.track_width, DriveLimits(accel, decel, rate_max, rate_accel)
+        )
+        self.estimator = Estimator(config.noise, seed=config.seed)
+        self.to_runtime = DelayLine(config.to_runtime, random.Random(config.seed + 1))
+        self.to_vehicle = DelayLine(config.to_vehicle, random.Random(config.seed + 2))
+        self.faults = FaultBoard()
+        for spec in config.faults:
+            self.faults.schedule(spec, 0.0)
+        self.timing = LoopTiming(1.0 / config.physics_hz / config.speedup)
+        self._closed = False
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
+        endpoint = config.endpoint
+        self._peer: tuple[str, int] | None = None
+        try:
+            if endpoint.listen:
+                self._sock.bind((endpoint.host, endpoint.port))
+            else:
+                self._sock.bind((endpoint.host, 0))
+                self._peer = (endpoint.host, endpoint.port)
+            self._control: socket.socket | None = None
+            if config.control_port is not None:
+                self._control = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self._control.setblocking(False)
+                self._control.bind(("127.0.0.1", config.control_port))
+        except OSError as exc:
+            self.close()
+            msg = f"{endpoint}: cannot bind: {exc.strerror or exc}"
+            raise SilError(msg) from exc
+        self.stop_requested = False
+        self._loop_period = None if self.autopilot.loop_hz is None else 1.0 / self.autopilot.loop_hz
+        self._next_loop = 0.0
+        self._last_loop: float | None = None
+        self._next_truth = 0.0
+        self._contacts: tuple[str, ...] = ()
+        self._out_of_bounds = False
+        self.estimate: Estimate | None = None
+        self.commands = 0
+        self.truth_log = TruthLog(config.truth_log) if config.truth_log is not None else None
+        self._log("header", **self._header())
+
+    # -- reporting -----------------------------------------------------------------------
+    def _header(self) -> dict[str, Any]:
+        c = self.config
+        return {
+            "mission": str(c.mission.path),
+            "personality": c.personality,
+            "spawn": list(self.spawn),
+            "noise": asdict(c.noise),
+            "to_runtime": asdict(c.to_runtime),
+            "to_vehicle": asdict(c.to_vehicle),
+            "physics_hz": c.physics_hz,
+            "speedup": c.speedup,
+            "ekf_delay": c.ekf_delay,
+            "ekf_origin": c.ekf_origin,
+            "params": self.autopilot.params,
+            "wheel_radius": self.world.wheel_radius,
+            "track_width": self.world.track_width,
+            "footprint_radius": c.mission.robot.footprint_radius,
+            "wall": time.time(),
+        }
+
+    def _log(self, record_type: str, /, **fields: Any) -> None:
+        if self.truth_log is not None:
+            self.truth_log.write(record_type, **fields)
+
+    def _event(self, **fields: Any) -> None:
+        self._log("event", wall=time.time(), **fields)
+
+    def address(self) -> tuple[str, int]:
+        host, port = self._sock.getsockname()
+        return str(host), int(port)
+
+    def ready_info(self) -> dict[str, Any]:
+        """The ready line's content: where to talk to the vehicle."""
+        host, port = self.address()
+        endpoint = self.config.endpoint
+        control = None
+        if self._control is not None:
+            control = f"udp:127.0.0.1:{self._control.getsockname()[1]}"
+        return {
+            "ready": True,
+            "mavlink": f"udp:{host}:{port}" if endpoint.listen else str(endpoint),
+            "mavlink_mode": "listen" if endpoint.listen else "connect",
+            "mavlink_port": port,
+            "control": control,
+            "personality": self.config.personality,
+            "system_id": self.config.system_id,
+            "component_id": self.config.component_id,
+            "spawn": list(self.spawn),
+            "physics_hz": self.config.physics_hz,
+            "speedup": self.config.speedup,
+            "truth_log": str(self.config.truth_log) if self.config.truth_log else None,
+        }
+
+    def stream_rates(self) -> dict[str, float]:
+        """Mean rate each message was sent at so far (Hz of vehicle time)."""
+        t = self.world.time
+        if t <= 0.0:
+            return {}
+        return {name: count / t for name, count in sorted(self.autopilot.sent_counts.items())}
+
+    def status(self) -> dict[str, Any]:
+        truth = self.world.state()
+        return {
+            "t": self.world.time,
+            "wall": time.time(),
+            "truth": truth._asdict(),
+            "estimate": None if self.estimate is None else self.estimate._asdict(),
+            "mode": self.autopilot.mode,
+            "armed": self.autopilot.armed,
+            "drive_target": [self.drive.speed, self.drive.yaw_rate],
+            "contacts": list(self._contacts),
+            "out_of_bounds": self._out_of_bounds,
+            "faults": [r.as_dict() for r in self.faults.records],
+            "commands": self.commands,
+            "timing": self.timing.summary(full=False),
+            "streams": self.stream_rates(),
+            "link": self._link_stats(),
+        }
+
+    def _link_stats(self) -> dict[str, Any]:
+        return {
+            "to_runtime": {"sent": self.to_runtime.sent, "lost": self.to_runtime.lost},
+            "to_vehicle": {"sent": self.to_vehicle.sent, "lost": self.to_vehicle.lost},
+            "peer": None if self._peer is None else f"udp:{self._peer[0]}:{self._peer[1]}",
+        }
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "t": self.world.time,
+            "timing": self.timing.summary(),
+            "streams": self.stream_rates(),
+            "link": self._link_stats(),
+            "faults": [r.as_dict() for r in self.faults.records],
+            "commands": self.commands,
+        }
+
+    # -- one step ------------------------------------------------------------------------
+    def step(self) -> None:
+        """One physics step with everything around it, at vehicle time `world.time`."""
+        t = self.world.time
+        wall = time.time()
+        if self._control is not None:
+            # Before the fault board: a fault asked for now starts in this very step.
+            for request, address in self._receive(self._control):
+                self._control_request(request, address, t)
+        for record in self.faults.starting(t, wall):
+            self._start_fault(record, t)
+        cut = self.faults.link_cut(t)
+        extra_loss = self.faults.extra_loss(t)
+        for datagram, address in self._receive(self._sock):
+            if cut:
+                self.to_vehicle.sent += 1
+                self.to_vehicle.lost += 1
+                continue
+            if self.config.endpoint.listen:
+                self._peer = address
+            self.to_vehicle.push(datagram, t, extra_loss)
+        for datagram in self.to_vehicle.due(t):
+            for command in self.autopilot.receive(datagram, t):
+                self._note_command(command)
+        truth = self.world.state()
+        self.estimate = self.estimator.update(t, truth)
+        if self._loop_period is None or t >= self._next_loop - 1e-9:
+            self._loop(t)
+        for event in self.autopilot.events:
+            self._event(**event)
+        self.autopilot.events.clear()
+        for datagram in self.autopilot.drain():
+            if cut:
+                self.to_runtime.sent += 1
+                self.to_runtime.lost += 1
+            else:
+                self.to_runtime.push(datagram, t, extra_loss)
+        for datagram in self.to_runtime.due(t):
+            if self._peer is None:
+                self.to_runtime.lost += 1  # nobody to send to yet (listening, no peer heard)
+                continue
+            try:
+                self._sock.sendto(datagram, self._peer)
+            except OSError:
+                self.to_runtime.lost += 1
+        self._watch_world(t, truth)
+        if t >= self._next_truth - 1e-9:
+            self._next_truth += 1.0 / self.config.truth_hz
+            self._log_state(t, wall, truth)
+        self.world.step()
+
+    def _loop(self, t: float) -> None:
+        """The autopilot's main loop: supervision, streams, then the drive controller."""
+        assert self.estimate is not None
+        est = self.estimate
+        dt = self.world.dt if self._last_loop is None else t - self._last_loop
+        self._last_loop = t
+        if self._loop_period is not None:
+            self._next_loop += self._loop_period
+        target = self.autopilot.tick(t, est, self.faults.telemetry(t))
+        if target.armed:
+            wheels = self.drive.update(target.speed, target.yaw_rate, est.v, est.omega, dt)
+        else:
+            wheels = self.drive.hold()
+        self.world.set_wheel_speeds(wheels.left, wheels.right)
+
+    def _receive(self, sock: socket.socket) -> list[tuple[bytes, tuple[str, int]]]:
+        out: list[tuple[bytes, tuple[str, int]]] = []
+        while True:
+            try:
+                datagram, address = sock.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except ConnectionRefusedError:
+                continue  # an ICMP error from an earlier send; the socket stays usable
+            except OSError:
+                return out
+            out.append((datagram, address))
+
+    def _note_command(self, command: MotionCommand) -> None:
+        self.commands += 1
+        self._log("command", **command._asdict())
+        for record in self.faults.note_command(command.t, command.speed, command.yaw_rate):
+            self._event(
+                event="first_zero_command",
+                fault=record.id,
+                kind=record.spec.kind,
+                t=command.t,
+                latency=record.stop_latency,
+            )
+
+    def _start_fault(self, record: FaultRecord, t: float) -> None:
+        spec = record.spec
+        self._event(event="fault", fault=record.id, kind=spec.kind, t=t, end=record.end, value=spec.value)
+        if spec.kind == "cut":
+            self.to_runtime.drop_all()
+            self.to_vehicle.drop_all()
+        elif spec.kind == "mode" and spec.value is not None:
+            self.autopilot.force_mode(spec.value, t)
+
+    def _watch_world(self, t: float, truth: TrueState) -> None:
+        contacts = self.world.contacts()
+        for name in set(contacts) - set(self._contacts):
+            self._event(event="collision", t=t, obstacle=name, x=truth.x, y=truth.y, psi=truth.psi, v=truth.v)
+        for name in set(self._contacts) - set(contacts):
+            self._event(event="contact_end", t=t, obstacle=name)
+        self._contacts = contacts
+        b, r = self.config.mission.site.bounds, self.config.mission.robot.footprint_radius
+        outside = not (b.xmin + r <= truth.x <= b.xmax - r and b.ymin + r <= truth.y <= b.ymax - r)
+        if outside != self._out_of_bounds:
+            self._event(event="out_of_bounds" if outside else "back_in_bounds", t=t, x=truth.x, y=truth.y)
+            self._out_of_bounds = outside
+
+    def _log_state(self, t: float, wall: float, truth: TrueState) -> None:
+        if self.truth_log is None:
+            return
+        est = self.estimate
+        self._log(
+            "state",
+            t=t,
+            wall=wall,
+            x=truth.x,
+            y=truth.y,
+            psi=truth.psi,
+            v=truth.v,
+            v_lateral=truth.v_lateral,
+            omega=truth.omega,
+            est=None if est is None else [est.x, est.y, est.psi, est.v, est.omega],
+            mode=self.autopilot.mode,
+            armed=self.autopilot.armed,
+            drive_target=[self.drive.speed, self.drive.yaw_rate],
+            contacts=list(self._contacts),
+            out_of_bounds=self._out_of_bounds,
+        )
+
+    # -- control socket ------------------------------------------------------------------
+    def _control_request(self, request: bytes, address: tuple[str, int], t: float) -> None:
+        try:
+            reply = self._control_reply(json.loads(request), t)
+        except (ValueError, SilError, TypeError, AttributeError) as exc:
+            reply = {"ok": False, "error": " ".join(str(exc).split())}
+        assert self._control is not None
+        with contextlib.suppress(OSError):  # the asker is gone; nothing to tell
+            self._control.sendto(json.dumps(finite(reply)).encode(), address)
+
+    def _control_reply(self, request: dict[str, Any], t: float) -> dict[str, Any]:
+        op = request.get("op")
+        if op == "status":
+            return {"ok": True, **self.status()}
+        if op == "stop":
+            self.stop_requested = True
+            return {"ok": True, "t": t}
+        if op == "fault":
+            spec = make_fault(
+                str(request.get("kind")),
+                None if request.get("at") is None else float(request["at"]),
+                None if request.get("duration") is None else float(request["duration"]),
+                None if request.get("value") is None else str(request["value"]),
+                "control",
+            )
+            if spec.kind == "mode" and spec.value not in self.autopilot.modes:
+                msg = f"control: value: expected one of {', '.join(self.autopilot.modes)}, got {spec.value!r}"
+                raise SilError(msg)
+            record = self.faults.schedule(spec, t)
+            return {"ok": True, "fault": record.as_dict()}
+        msg = f"control: op: expected status, fault or stop, got {op!r}"
+        raise SilError(msg)
+
+    # -- pacing --------------------------------------------------------------------------
+    def run(self, should_stop: Callable[[], bool] = lambda: False) -> dict[str, Any]:
+        """Step in real time (x speedup) until the duration, a stop request or `should_stop()`."""
+        period = 1.0 / self.config.physics_hz / self.config.speedup
+        duration = self.config.duration
+        deadline = time.perf_counter()
+        while not (self.stop_requested or should_stop()):
+            if duration is not None and self.world.time >= duration - 1e-9:
+                break
+            started = time.perf_counter()
+            self.step()
+            finished = time.perf_counter()
+            self.timing.add(finished - started)
+            deadline += period
+            lag = finished - deadline
+            if lag < 0.0:
+                time.sleep(-lag)
+            else:
+                self.timing.max_lag = max(self.timing.max_lag, lag)
+                if lag > MAX_LAG:
+                    self.timing.slips += 1
+                    deadline = finished
+        summary = self.summary()
+        self._log("summary", **summary)
+        return summary
+
+    def close(self) -> None:
+        """Release the sockets, the physics client and the log (safe to call twice)."""
+        if self._closed:
+            return
+        self._closed = True
+        for sock in (self._sock, getattr(self, "_control", None)):
+            if sock is not None:
+                sock.close()
+        self.world.close()
+        truth_log: TruthLog | None = getattr(self, "truth_log", None)
+        if truth_log is not None:
+            truth_log.close()

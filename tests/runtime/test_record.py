@@ -1,0 +1,193 @@
+"""The flight record: real rosbags MCAP files written, read back, overflowed, killed and recovered."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.errors import ConfigError
+from runtime.record import (
+    CMD_TOPIC,
+    DIAGNOSTICS_TOPIC,
+    EVENTS_TOPIC,
+    ODOM_TOPIC,
+    RECORD_CLOSED,
+    FlightRecorder,
+    read_record,
+    recover,
+)
+from tests.fixtures.bundles import REPO_ROOT
+
+T0 = 1_767_225_600.0  # 2026-01-01 UTC, on the loop's wall-aligned clock
+
+
+def _write_ticks(recorder: FlightRecorder, n: int, obs: np.ndarray) -> None:
+    """Tick i: odom at x=i, command (i/n, -i/n), diagnostics with the shared (mutated) observation buffer."""
+    for i in range(n):
+        stamp = T0 + i / 80.0
+        psi = math.remainder(0.37 * i, 2 * math.pi)
+        recorder.odom(stamp - 0.004, float(i), -0.5 * i, psi, 1.0 + i / n, 0.25)
+        recorder.command(stamp, i / n, -i / n)
+        obs[:] = i
+        recorder.diagnostics(stamp, {"tick": i, "state": "executing", "subtask": "c0", "obs": obs,
+                                     "command": [i / n, -i / n], "lateness": math.nan if i == 3 else 1e-5})
+        if i % 50 == 0:
+            recorder.event(stamp, {"from": "ready", "to": "executing", "subtask": "c0", "reason": "tick50",
+                                   "detail": f"tick {i}"})
+
+
+def test_roundtrip_every_tick_exactly(tmp_path: Path) -> None:
+    n = 400
+    path = tmp_path / "flight"
+    obs = np.zeros(8, dtype=np.float32)
+    with FlightRecorder(path) as recorder:
+        _write_ticks(recorder, n, obs)
+    summary = recorder.close()  # idempotent: the same summary again
+    assert summary.dropped == 0 and summary.error is None
+    assert dict(summary.written) == {ODOM_TOPIC: n, CMD_TOPIC: n, DIAGNOSTICS_TOPIC: n, EVENTS_TOPIC: n // 50 + 1}
+
+    record = read_record(path)
+    assert [o.x for o in record.odom] == [float(i) for i in range(n)]
+    assert [o.y for o in record.odom] == [-0.5 * i for i in range(n)]
+    assert [o.stamp for o in record.odom] == [round((T0 + i / 80.0 - 0.004) * 1e9) for i in range(n)]
+    assert [(o.v, o.omega) for o in record.odom] == [(1.0 + i / n, 0.25) for i in range(n)]
+    for i, o in enumerate(record.odom):
+        assert abs(o.psi - math.remainder(0.37 * i, 2 * math.pi)) < 1e-14
+    assert [(c.stamp, c.v, c.omega) for c in record.commands] == [
+        (round((T0 + i / 80.0) * 1e9), i / n, -i / n) for i in range(n)]
+    assert [d["tick"] for d in record.diagnostics] == list(range(n))
+    # The buffer was copied at each call, not read later by the writer thread.
+    assert [d["obs"] for d in record.diagnostics] == [[float(i)] * 8 for i in range(n)]
+    assert math.isnan(record.diagnostics[3]["lateness"]) and record.diagnostics[4]["lateness"] == 1e-5
+    assert all(d["record_dropped"] == 0 for d in record.diagnostics)
+    assert [d["stamp"] for d in record.diagnostics] == [c.stamp for c in record.commands]
+    assert [e["detail"] for e in record.events[:-1]] == [f"tick {i}" for i in range(0, n, 50)]
+    closing = record.events[-1]
+    assert closing["reason"] == RECORD_CLOSED and closing["detail"]["written"][ODOM_TOPIC] == n
+    assert record.dropped == 0
+    # A complete record needs no recovery.
+    assert recover(path).already_complete
+
+
+def test_overflow_drops_the_newest_and_records_the_count(tmp_path: Path) -> None:
+    path = tmp_path / "flight"
+    pushed = 3000
+    with FlightRecorder(path, queue_size=8) as recorder:
+        start = time.perf_counter()
+        for i in range(pushed):
+            recorder.diagnostics(T0 + i * 1e-3, {"tick": i})
+        elapsed = time.perf_counter() - start
+        time.sleep(0.1)  # let the writer drain, so the last ticks get in and report the count so far
+        recorder.diagnostics(T0 + 10.0, {"tick": pushed})
+    summary = recorder.close()
+    record = read_record(path)
+    ticks = [d["tick"] for d in record.diagnostics]
+    assert summary.dropped > 0 and record.dropped == summary.dropped
+    assert len(ticks) + summary.dropped == pushed + 1
+    # What got in is in order with gaps (newest dropped, older kept); the count is visible as it grows.
+    assert ticks == sorted(ticks) and ticks[0] == 0 and ticks[-1] == pushed
+    assert record.diagnostics[-1]["record_dropped"] == summary.dropped
+    counts = [d["record_dropped"] for d in record.diagnostics]
+    assert counts == sorted(counts) and counts[0] == 0
+    # Never waited on the writer: thousands of calls in well under a loop period each.
+    assert elapsed / pushed < 1e-3
+
+
+def test_lifecycle_errors(tmp_path: Path) -> None:
+    recorder = FlightRecorder(tmp_path / "flight")
+    with pytest.raises(RuntimeError, match="not open"):
+        recorder.command(T0, 0.0, 0.0)
+    recorder.open()
+    recorder.command(T0, 0.5, 0.0)
+    recorder.close()
+    recorder.command(T0 + 1, 0.5, 0.0)  # after close: ignored, not an error on the shutdown path
+    assert len(read_record(tmp_path / "flight").commands) == 1
+    with pytest.raises(ConfigError, match="expected a path that does not exist yet"):
+        FlightRecorder(tmp_path / "flight").open()
+    with pytest.raises(ConfigError, match="expected an existing parent directory"):
+        FlightRecorder(tmp_path / "no" / "such" / "flight").open()
+
+
+KILLED_WRITER = textwrap.dedent(
+    """
+    import sys, time
+    from runtime.record import FlightRecorder
+    recorder = FlightRecorder(sys.argv[1], flush_interval=0.05).open()
+    i, reported = 0, -1
+    while True:
+        stamp = 1767225600.0 + i / 400.0
+        recorder.odom(stamp, float(i), 0.0, 0.0, 1.0, 0.0)
+        recorder.command(stamp, 1.0, 0.0)
+        recorder.diagnostics(stamp, {"tick": i})
+        i += 1
+        if recorder.flushed != reported:
+            reported = recorder.flushed
+            print(reported, flush=True)
+        time.sleep(1 / 400.0)
+    """
+)
+
+
+def test_sigkill_mid_recording_then_recover(tmp_path: Path) -> None:
+    path = tmp_path / "killed"
+    child = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, str(path)], cwd=REPO_ROOT,
+                             stdout=subprocess.PIPE, text=True)
+    flushed = 0
+    try:
+        assert child.stdout is not None
+        deadline = time.monotonic() + 30.0
+        while flushed < 600 and time.monotonic() < deadline:
+            line = child.stdout.readline()
+            assert line, "the recording process ended early"
+            flushed = int(line)
+    finally:
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait()
+    assert child.returncode == -signal.SIGKILL and flushed >= 600
+
+    assert not (path / "metadata.yaml").exists()
+    with pytest.raises(ConfigError, match=r"metadata\.yaml: expected a closed record.*recover"):
+        read_record(path)
+    report = recover(path)
+    assert not report.already_complete
+    assert report.total >= flushed and report.discarded_bytes >= 0
+
+    record = read_record(path)
+    n = len(record.odom)
+    assert n + len(record.commands) + len(record.diagnostics) == report.total and n >= flushed // 3
+    # Each topic survives as a clean prefix of what was written (a chunk may end mid-tick).
+    assert [o.x for o in record.odom] == [float(i) for i in range(n)]
+    assert [d["tick"] for d in record.diagnostics] == list(range(len(record.diagnostics)))
+    assert n - 1 <= len(record.diagnostics) <= n and n - 1 <= len(record.commands) <= n
+    assert record.dropped == 0
+    assert recover(path).already_complete
+
+
+def test_torn_chunk_is_cut_and_reported(tmp_path: Path) -> None:
+    path = tmp_path / "torn"
+    with FlightRecorder(path, flush_interval=0.02) as recorder:
+        for i in range(600):
+            recorder.odom(T0 + i / 80.0, float(i), 0.0, 0.0, 0.0, 0.0)
+            if i % 100 == 99:
+                time.sleep(0.1)  # several chunks get flushed
+    mcap = next(path.glob("*.mcap"))
+    complete = len(read_record(path).odom)
+    # As if the process died while writing a chunk: no metadata, file cut inside the data.
+    (path / "metadata.yaml").unlink()
+    data = mcap.read_bytes()
+    cut = int(len(data) * 0.6)
+    mcap.write_bytes(data[:cut])
+
+    report = recover(path)
+    record = read_record(path)
+    assert report.discarded_bytes > 0 and 0 < report.total == len(record.odom) < complete
+    assert [o.x for o in record.odom] == [float(i) for i in range(report.total)]

@@ -1,0 +1,289 @@
+"""Reading bags of all three formats written with rosbags from known values, and bad bags."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
+
+from sil.bags import BagError, OdometryLayout, _odometry_fields, open_bag, yaw_of_quaternion
+from tests.sil.bagfactory import (
+    EPOCH_NS,
+    FORMATS,
+    arc,
+    odometry_stream,
+    string_stream,
+    twist_stream,
+    typestore_of,
+    write_bag,
+)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_odometry_round_trip_is_exact(tmp_path: Path, fmt: str) -> None:
+    trajectory = arc(n=120, omega=0.9)  # turns past +-pi, so yaw wraps
+    path = write_bag(tmp_path / "bag", fmt, [odometry_stream(fmt, trajectory, header_origin_ns=5_000_000)])
+    with open_bag(path) as bag:
+        assert bag.format == fmt
+        assert bag.warnings == []
+        track = bag.odometry(bag.find_odometry_topic())
+    assert (track.frame_id, track.child_frame_id) == ("odom", "base_link")
+    np.testing.assert_array_equal(track.x, trajectory.x)
+    np.testing.assert_array_equal(track.y, trajectory.y)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (track.psi - trajectory.psi))), 0.0, atol=1e-12)
+    np.testing.assert_array_equal(track.v, trajectory.v)
+    np.testing.assert_array_equal(track.omega, trajectory.omega)
+    expected_offsets = np.round(trajectory.t * 1e9).astype(np.int64)
+    np.testing.assert_array_equal(track.header_ns, 5_000_000 + expected_offsets)
+    np.testing.assert_array_equal(track.log_ns, EPOCH_NS + 3_000_000 + expected_offsets)
+
+
+def test_yaw_of_quaternion_covers_all_quadrants() -> None:
+    for psi in np.linspace(-math.pi + 1e-9, math.pi, 37):
+        got = yaw_of_quaternion(0.0, 0.0, math.sin(psi / 2), math.cos(psi / 2))
+        assert abs(math.remainder(got - psi, 2 * math.pi)) < 1e-12
+    # The same rotation from the negated quaternion, and yaw read past a roll.
+    assert yaw_of_quaternion(0.0, 0.0, -math.sin(0.35), -math.cos(0.35)) == pytest.approx(0.7)
+    roll = 0.2
+    qx, qw = math.sin(roll / 2), math.cos(roll / 2)
+    yaw = 1.1
+    cz, sz = math.cos(yaw / 2), math.sin(yaw / 2)
+    # q = q_yaw * q_roll (ZYX): yaw survives a roll.
+    assert yaw_of_quaternion(cz * qx, sz * qx, sz * qw, cz * qw) == pytest.approx(yaw)
+    assert yaw_of_quaternion(0.0, 0.0, 1.0, 0.0) == math.pi
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_commands_plain_and_stamped(tmp_path: Path, fmt: str) -> None:
+    commands = [(0.1 * i, 0.5 + 0.01 * i, -0.2 + 0.03 * i) for i in range(12)]
+    streams = [
+        odometry_stream(fmt, arc(n=10)),
+        twist_stream(fmt, commands, topic="/cmd_vel"),
+        twist_stream(fmt, commands[:5], topic="/stamped", stamped=True, header_origin_ns=7),
+    ]
+    path = write_bag(tmp_path / "bag", fmt, streams)
+    with open_bag(path) as bag:
+        plain = bag.commands("/cmd_vel")
+        stamped = bag.commands("/stamped")
+        topic, why = bag.find_command_topic()
+        assert bag.find_command_topic("/stamped") == ("/stamped", None)
+    assert topic is None and "/cmd_vel" in why and "/stamped" in why and "--cmd-topic" in why
+    assert plain.header_ns is None
+    np.testing.assert_array_equal(plain.v, [c[1] for c in commands])
+    np.testing.assert_array_equal(plain.omega, [c[2] for c in commands])
+    assert stamped.header_ns is not None
+    np.testing.assert_array_equal(stamped.header_ns, [7 + round(c[0] * 1e9) for c in commands[:5]])
+
+
+def test_strings_come_back_in_order(tmp_path: Path) -> None:
+    items = [(EPOCH_NS + i, f'{{"n": {i}}}') for i in range(5)]
+    path = write_bag(tmp_path / "bag", "ros2-mcap", [string_stream("ros2-mcap", "/vcrl/events", items)])
+    with open_bag(path) as bag:
+        got = bag.strings("/vcrl/events")
+    assert [(m.log_ns, m.data) for m in got] == items
+
+
+def test_topic_discovery_names_candidates(tmp_path: Path) -> None:
+    fmt = "ros2-sqlite3"
+    streams = [
+        odometry_stream(fmt, arc(n=5), topic="/wheel/odom"),
+        odometry_stream(fmt, arc(n=5), topic="/ekf/odom"),
+    ]
+    path = write_bag(tmp_path / "two", fmt, streams)
+    with open_bag(path) as bag:
+        with pytest.raises(
+            BagError, match=r"several nav_msgs/msg/Odometry topics \(/ekf/odom, /wheel/odom\).*--odom-topic"
+        ):
+            bag.find_odometry_topic()
+        assert bag.find_odometry_topic("/ekf/odom") == "/ekf/odom"
+        with pytest.raises(
+            BagError, match=r"--odom-topic /odom: no such topic \(topics: /ekf/odom .*/wheel/odom"
+        ):
+            bag.find_odometry_topic("/odom")
+        with pytest.raises(
+            BagError,
+            match="--cmd-topic /wheel/odom: expected geometry_msgs/msg/Twist or geometry_msgs/msg/TwistStamped, got nav_msgs/msg/Odometry",
+        ):
+            bag.find_command_topic("/wheel/odom")
+        assert bag.find_command_topic() == (None, "the bag has no Twist or TwistStamped topic")
+
+
+def test_bag_without_odometry(tmp_path: Path) -> None:
+    path = write_bag(tmp_path / "bag", "ros1", [twist_stream("ros1", [(0.0, 1.0, 0.0)])])
+    with (
+        open_bag(path) as bag,
+        pytest.raises(
+            BagError,
+            match=r"bag\.bag: no nav_msgs/msg/Odometry topic \(topics: /cmd_vel \(geometry_msgs/msg/Twist\)\)",
+        ),
+    ):
+        bag.find_odometry_topic()
+
+
+def test_foreign_odometry_type_is_named(tmp_path: Path) -> None:
+    """A custom message type on /odom (with its definition embedded) is reported, not misread."""
+    path = tmp_path / "custom"
+    with Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection(
+            "/odom",
+            "acme_msgs/msg/Pose2D",
+            msgdef="float64 x\nfloat64 y\nfloat64 theta\n",
+            rihs01="RIHS01_" + "0" * 64,
+        )
+        writer.write(connection, EPOCH_NS, b"\x00\x01\x00\x00" + bytes(24))
+    with pytest.raises(BagError, match=r"custom: cannot open the ros2-mcap bag: .*acme_msgs/msg/Pose2D"):
+        open_bag(path)
+
+
+def test_unknown_type_without_definition(tmp_path: Path) -> None:
+    """A type without an embedded definition and unknown to the type store fails on read, naming the topic."""
+    from sil.bags import _SalvagedMcap
+
+    path = write_bag(tmp_path / "bag", "ros2-mcap", [odometry_stream("ros2-mcap", arc(n=5))])
+    mcap = path / "bag.mcap"
+    salvaged = _SalvagedMcap(mcap)
+    salvaged.topics = {
+        name: dataclasses.replace(t, msgtype="acme_msgs/msg/Odom") for name, t in salvaged.topics.items()
+    }
+    _, _, raw = next(salvaged.raw(["/odom"]))
+    with pytest.raises(BagError, match="topic /odom: unknown message type acme_msgs/msg/Odom"):
+        salvaged.deserialize("/odom", raw)
+
+
+def _long_mcap(tmp_path: Path) -> tuple[Path, int]:
+    """An MCAP bag with several chunks (rosbags flushes a chunk at 1 MiB)."""
+    n = 4000
+    path = write_bag(tmp_path / "long", "ros2-mcap", [odometry_stream("ros2-mcap", arc(n=n, omega=0.05))])
+    return path, n
+
+
+def test_truncated_mcap_is_salvaged_up_to_where_it_ends(tmp_path: Path) -> None:
+    path, n = _long_mcap(tmp_path)
+    with open_bag(path) as bag:
+        full = bag.odometry("/odom")
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    data = (path / "long.mcap").read_bytes()
+    (killed / "killed.mcap").write_bytes(data[: int(len(data) * 0.7)])  # no metadata.yaml, no footer
+    with open_bag(killed) as bag:
+        assert bag.truncated
+        assert len(bag.warnings) == 2
+        assert "no metadata.yaml" in bag.warnings[0] and "truncated MCAP" in bag.warnings[1]
+        track = bag.odometry(bag.find_odometry_topic())
+    assert 0 < len(track) < n
+    np.testing.assert_array_equal(track.x, full.x[: len(track)])
+    np.testing.assert_array_equal(track.log_ns, full.log_ns[: len(track)])
+
+
+def test_mcap_cut_before_its_first_chunk_has_no_messages(tmp_path: Path) -> None:
+    path, _ = _long_mcap(tmp_path)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes((path / "long.mcap").read_bytes()[:5000])
+    with open_bag(cut) as bag:
+        assert "no complete message" in bag.warnings[0]
+        with pytest.raises(BagError, match="no nav_msgs/msg/Odometry topic"):
+            bag.find_odometry_topic()
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_corrupt_and_truncated_bags_give_one_clear_error(tmp_path: Path, fmt: str) -> None:
+    path = write_bag(tmp_path / "bag", fmt, [odometry_stream(fmt, arc(n=300))])
+    storage = path if fmt == "ros1" else next(p for p in path.iterdir() if p.suffix in (".db3", ".mcap"))
+    data = storage.read_bytes()
+    # Garbage over the middle of the file: the index, records or pages no longer parse.
+    damaged = bytearray(data)
+    damaged[len(data) // 3 : len(data) // 3 + 4000] = bytes(range(256)) * 15 + bytes(160)
+    storage.write_bytes(bytes(damaged))
+    with pytest.raises(BagError, match=re.escape(str(path))), open_bag(path) as bag:
+        bag.odometry(bag.find_odometry_topic())
+    if fmt == "ros1":
+        storage.write_bytes(data[: len(data) // 2])
+        with pytest.raises(BagError, match=r"bag\.bag: cannot open the ros1 bag: .*rosbag reindex"):
+            open_bag(path)
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "message"),
+    [
+        ("empty.bag", b"", "empty file, not a bag"),
+        ("noise.bag", b"hello, not a bag at all", "not a ROS bag"),
+        ("renamed.db3", b"#ROSBAG V2.0\n" + bytes(100), "looks like a ros1 bag but is not named \\*.bag"),
+        ("header.mcap", b"\x89MCAP0\r\n" + bytes(3), "header.mcap"),
+        ("pages.db3", b"SQLite format 3\x00" + bytes(200), "cannot open the ros2-sqlite3 bag"),
+    ],
+)
+def test_not_a_bag(tmp_path: Path, name: str, content: bytes, message: str) -> None:
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(BagError, match=message), open_bag(path) as bag:
+        bag.find_odometry_topic()
+
+
+def test_missing_paths_and_empty_directories(tmp_path: Path) -> None:
+    with pytest.raises(BagError, match="nothing: no such file or directory"):
+        open_bag(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BagError, match="not a ROS 2 bag directory"):
+        open_bag(tmp_path / "empty")
+
+
+def test_directory_bag_with_metadata_removed_still_reads(tmp_path: Path) -> None:
+    fmt = "ros2-sqlite3"
+    trajectory = arc(n=20)
+    path = write_bag(tmp_path / "bag", fmt, [odometry_stream(fmt, trajectory)])
+    (path / "metadata.yaml").unlink()
+    with open_bag(path) as bag:
+        assert "no metadata.yaml" in bag.warnings[0]
+        np.testing.assert_array_equal(bag.odometry("/odom").x, trajectory.x)
+    shutil.copy(path / "bag.db3", path / "other.db3")
+    with pytest.raises(BagError, match=r"no metadata\.yaml and 2 storage files"):
+        open_bag(path)
+
+
+def test_ros1_typestore_reads_header_seq(tmp_path: Path) -> None:
+    """ROS 1 Header has seq; the conversion reads the same stamp either way."""
+    store = typestore_of("ros1")
+    assert "seq" in store.types["std_msgs/msg/Header"].__dataclass_fields__
+    path = write_bag(
+        tmp_path / "b", "ros1", [odometry_stream("ros1", arc(n=3), header_origin_ns=1_500_000_000)]
+    )
+    with open_bag(path) as bag:
+        track = bag.odometry("/odom")
+    assert track.header_ns[0] == 1_500_000_000
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize(
+    ("frame_id", "child"),
+    [("odom", "base_link"), ("", ""), ("map", "b"), ("a_long_frame/x", "base_footprint_")],
+)
+def test_fast_odometry_decoding_matches_rosbags(tmp_path: Path, fmt: str, frame_id: str, child: str) -> None:
+    """Every string length (so every CDR alignment case) decodes to exactly what rosbags deserializes."""
+    store = typestore_of(fmt)
+    stream = odometry_stream(fmt, arc(n=8, omega=-0.7), frame_id=frame_id, header_origin_ns=1_234_567_891)
+    for _, message in stream.messages:
+        message.child_frame_id = child
+    path = write_bag(tmp_path / "bag", fmt, [stream])
+    layout = OdometryLayout.ROS1 if fmt == "ros1" else OdometryLayout.CDR
+    with open_bag(path) as bag:
+        raws = [raw for _, raw in bag._raw("/odom")]
+        track = bag.odometry("/odom")
+    assert len(raws) == 8
+    for raw in raws:
+        expected = _odometry_fields(
+            store.deserialize_ros1(raw, "nav_msgs/msg/Odometry")
+            if fmt == "ros1"
+            else store.deserialize_cdr(raw, "nav_msgs/msg/Odometry")
+        )
+        assert layout.decode(raw) == expected
+    assert (track.frame_id, track.child_frame_id) == (frame_id, child)
+    # Bytes of another layout are refused, not misread.
+    assert layout.decode(raws[0][:-8]) is None
+    assert layout.decode(raws[0] + bytes(8)) is None

@@ -1,0 +1,384 @@
+"""The SIL vehicle's parts in-process: geometry, link, faults, estimator, drive, world, frames.
+
+Real pybullet, no mocks; everything here runs in a few seconds.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import random
+import statistics
+from pathlib import Path
+
+import pytest
+
+from runtime.spec import load_mission, parse_mission, pose
+from sil import polygon
+from sil.autopilot import geodesy_for, ned_state, px4_custom_mode
+from sil.drive import DriveLimits, SkidSteerDrive
+from sil.errors import SilError
+from sil.estimator import NO_NOISE, Estimate, Estimator, NoiseSpec, parse_noise
+from sil.faults import FaultBoard, TelemetryState, parse_fault
+from sil.netem import DelayLine, Impairment, parse_pair
+from sil.world import TrueState, World, check_spawn
+
+ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.timeout(60)
+
+
+def _mission(**site: object) -> object:
+    """warthog.yaml with its site replaced (a real mission tree through the real parser)."""
+    import yaml
+
+    path = ROOT / "missions" / "warthog.yaml"
+    tree = yaml.safe_load(path.read_text())
+    tree["site"].update(site)
+    return parse_mission(tree, path)
+
+
+# -- polygons ----------------------------------------------------------------------------
+L_SHAPE = ((0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (1.0, 1.0), (1.0, 3.0), (0.0, 3.0))
+
+
+def _area(vertices: tuple[tuple[float, float], ...]) -> float:
+    return 0.5 * sum(
+        x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(vertices, vertices[1:] + vertices[:1], strict=True)
+    )
+
+
+def test_polygon_containment_and_distance() -> None:
+    assert polygon.contains(L_SHAPE, 0.5, 2.5)
+    assert polygon.contains(L_SHAPE, 3.5, 0.5)
+    assert not polygon.contains(L_SHAPE, 2.0, 2.0)  # in the notch
+    assert polygon.distance(L_SHAPE, 2.0, 2.0) == pytest.approx(1.0)
+    assert polygon.distance(L_SHAPE, 5.0, 2.0) == pytest.approx(
+        math.hypot(1.0, 1.0)
+    )  # nearest is the corner (4, 1)
+
+
+def test_concave_polygon_triangulates_into_its_area() -> None:
+    assert not polygon.is_convex(L_SHAPE)
+    triangles = polygon.triangulate(L_SHAPE)
+    assert len(triangles) == len(L_SHAPE) - 2
+    assert all(_area(t) > 0.0 for t in triangles)
+    assert sum(_area(t) for t in triangles) == pytest.approx(_area(L_SHAPE))
+    assert polygon.axis_aligned_box(((0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0))) == (0.0, 2.0, 0.0, 1.0)
+    assert polygon.axis_aligned_box(((0.0, 0.0), (2.0, 0.0), (2.5, 1.0), (0.0, 1.0))) is None
+
+
+# -- link impairments ----------------------------------------------------------------------
+def _arrivals(line: DelayLine, count: int, spacing: float) -> list[tuple[float, int]]:
+    for i in range(count):
+        line.push(i.to_bytes(2, "big"), i * spacing)
+    arrivals: list[tuple[float, int]] = []
+    t = 0.0
+    while len(arrivals) < count:
+        arrivals += [(t, int.from_bytes(d, "big")) for d in line.due(t)]
+        t += 0.0005
+    return arrivals
+
+
+def test_delay_line_latency_and_jitter() -> None:
+    # Telemetry-like spacing (25 ms) against 10 ms jitter: delays are the configured distribution.
+    arrivals = _arrivals(DelayLine(Impairment(latency=0.05, jitter=0.01), random.Random(1)), 2000, 0.025)
+    delays = [arrived - i * 0.025 for arrived, i in arrivals]
+    assert statistics.mean(delays) == pytest.approx(0.05, abs=0.002)
+    assert statistics.pstdev(delays) == pytest.approx(0.01, rel=0.2)
+
+
+def test_delay_line_never_reorders() -> None:
+    # Datagrams 1 ms apart with 10 ms jitter: a late one holds back those behind it.
+    arrivals = _arrivals(DelayLine(Impairment(latency=0.05, jitter=0.01), random.Random(1)), 2000, 0.001)
+    order = [i for _, i in arrivals]
+    assert order == sorted(order)
+    assert min(arrived - i * 0.001 for arrived, i in arrivals) >= 0.0
+
+
+def test_delay_line_loss_rate_and_cut() -> None:
+    line = DelayLine(Impairment(loss=0.3), random.Random(2))
+    for _ in range(4000):
+        line.push(b"x", 0.0)
+    assert line.lost / line.sent == pytest.approx(0.3, abs=0.03)
+    assert len(line.due(0.0)) == line.sent - line.lost
+    clean = DelayLine(Impairment(latency=0.1), random.Random(3))
+    clean.push(b"y", 1.0, extra_loss=1.0)
+    assert clean.due(2.0) == []
+    clean.push(b"z", 3.0)
+    assert clean.drop_all() == 1
+    assert clean.due(4.0) == []
+
+
+def test_pair_options_parse() -> None:
+    assert parse_pair("20", "--latency-ms") == (20.0, 20.0)
+    assert parse_pair("20,5", "--latency-ms") == (20.0, 5.0)
+    with pytest.raises(SilError, match="--loss"):
+        parse_pair("1.5", "--loss", high=1.0)
+    with pytest.raises(SilError, match="--latency-ms"):
+        parse_pair("a,b,c", "--latency-ms")
+
+
+# -- faults --------------------------------------------------------------------------------
+def test_fault_specs_parse_and_reject() -> None:
+    freeze = parse_fault("freeze@10+2")
+    assert (freeze.kind, freeze.at, freeze.duration, freeze.value) == ("freeze", 10.0, 2.0, None)
+    loss = parse_fault("loss@0+30=0.5")
+    assert (loss.duration, loss.value) == (30.0, "0.5")
+    assert parse_fault("mode@8=HOLD").value == "HOLD"
+    for bad in ("freeze@10", "warp@1+1", "loss@0+1=2", "mode@3", "nan@x+1"):
+        with pytest.raises(SilError):
+            parse_fault(bad)
+
+
+def test_fault_board_measures_the_first_stop_after_a_fault() -> None:
+    board = FaultBoard()
+    record = board.schedule(parse_fault("nan@1+2"), 0.0)
+    assert board.starting(0.5, 0.0) == []
+    assert board.telemetry(0.5) is TelemetryState.NORMAL
+    assert board.starting(1.0, 100.0) == [record]
+    assert board.telemetry(1.5) is TelemetryState.NAN
+    assert (
+        board.note_command(1.02, 1.0, 0.0) == []
+    )  # still moving: computed before the fault reached the runtime
+    assert board.note_command(1.07, 0.0, 0.0) == [record]
+    board.note_command(1.5, 0.5, 0.1)  # motion after the stop, inside the fault: counted
+    board.note_command(3.5, 0.5, 0.1)  # after the fault: not counted
+    assert record.stop_latency == pytest.approx(0.07)
+    assert record.motion_after_stop == 1
+    assert record.commands_during == 3
+    assert board.telemetry(3.0) is TelemetryState.NORMAL
+
+
+# -- estimator -----------------------------------------------------------------------------
+def _truth(
+    x: float = 3.0, y: float = -2.0, psi: float = 0.7, v: float = 1.0, omega: float = 0.2
+) -> TrueState:
+    return TrueState(x, y, 0.0, 0.0, 0.0, psi, v * math.cos(psi), v * math.sin(psi), v, 0.0, omega, 0.0, 0.0)
+
+
+def test_estimator_white_noise_matches_its_sigmas() -> None:
+    noise = NoiseSpec(
+        position_sigma=0.1,
+        heading_sigma=0.02,
+        velocity_sigma=0.05,
+        yaw_rate_sigma=0.03,
+        position_drift=0.0,
+        heading_drift=0.0,
+    )
+    estimator = Estimator(noise, seed=3)
+    truth = _truth()
+    samples = [estimator.update(i / 240.0, truth) for i in range(6000)]
+    assert statistics.pstdev(s.x for s in samples) == pytest.approx(0.1, rel=0.05)
+    assert statistics.pstdev(s.y for s in samples) == pytest.approx(0.1, rel=0.05)
+    assert statistics.pstdev(s.psi for s in samples) == pytest.approx(0.02, rel=0.05)
+    assert statistics.pstdev(s.v for s in samples) == pytest.approx(0.05, rel=0.05)
+    assert statistics.pstdev(s.omega for s in samples) == pytest.approx(0.03, rel=0.05)
+    assert statistics.mean(s.x for s in samples) == pytest.approx(truth.x, abs=0.01)
+    # World velocity is the noisy body velocity rotated by the noisy heading.
+    s = samples[-1]
+    assert math.hypot(s.vx, s.vy) == pytest.approx(math.hypot(s.v, s.v_lateral))
+
+
+def test_estimator_drift_is_a_random_walk() -> None:
+    noise = NoiseSpec(
+        position_sigma=0.0,
+        heading_sigma=0.0,
+        velocity_sigma=0.0,
+        yaw_rate_sigma=0.0,
+        position_drift=0.02,
+        heading_drift=0.01,
+    )
+    finals = []
+    for seed in range(300):
+        estimator = Estimator(noise, seed=seed)
+        for i in range(101):
+            last = estimator.update(i * 0.1, _truth())  # 10 s
+        finals.append(last)
+    # Variance of a random walk after T seconds: drift^2 * T.
+    assert statistics.pstdev(e.x - 3.0 for e in finals) == pytest.approx(0.02 * math.sqrt(10.0), rel=0.15)
+    assert statistics.pstdev(e.psi - 0.7 for e in finals) == pytest.approx(0.01 * math.sqrt(10.0), rel=0.15)
+
+
+def test_no_noise_reports_the_truth_and_noise_specs_parse() -> None:
+    truth = _truth()
+    est = Estimator(NO_NOISE).update(1.0, truth)
+    assert (est.x, est.y, est.psi, est.v, est.omega) == (truth.x, truth.y, truth.psi, truth.v, truth.omega)
+    assert parse_noise("pos=0.2,heading_drift=0").position_sigma == 0.2
+    assert parse_noise("pos=0.2,heading_drift=0").heading_sigma == NoiseSpec().heading_sigma
+    with pytest.raises(SilError, match="--noise"):
+        parse_noise("position=1")
+    with pytest.raises(SilError, match="--noise"):
+        parse_noise("pos=-1")
+
+
+# -- frames on the wire ----------------------------------------------------------------------
+def test_ned_state_converts_enu_to_ned_frd() -> None:
+    est = Estimate(
+        t=2.5,
+        x=3.0,
+        y=4.0,
+        z=0.0,
+        roll=0.0,
+        pitch=0.1,
+        psi=0.0,
+        vx=1.0,
+        vy=0.0,
+        v=1.0,
+        v_lateral=0.0,
+        omega=0.5,
+        roll_rate=0.0,
+        pitch_rate=0.0,
+    )
+    s = ned_state(est, geodesy_for(None, None))
+    assert (s.x, s.y) == (4.0, 3.0)
+    assert (s.vx, s.vy) == (0.0, 1.0)
+    assert s.yaw == pytest.approx(math.pi / 2.0)  # facing east
+    assert s.yawspeed == -0.5  # a left turn is negative about z down
+    assert s.pitch == -0.1  # nose up in FLU is negative about FRD's y... and back
+    assert s.time_boot_ms == 2500
+    north_facing = ned_state(est._replace(psi=math.pi / 2.0), geodesy_for(None, None))
+    assert north_facing.yaw == pytest.approx(0.0)
+    # EKF origin at the spawn point: positions relative to it.
+    spawned = ned_state(est, geodesy_for(None, (1.0, 1.0)))
+    assert (spawned.x, spawned.y) == pytest.approx((3.0, 2.0))
+    assert px4_custom_mode(6) == 6 << 16
+
+
+def test_geodesy_round_trips_through_the_runtimes_frames() -> None:
+    from runtime.frames import local_offset
+
+    geo = geodesy_for((47.0, 8.0, 400.0, 0.0), (10.0, -5.0))
+    lat, lon = geo.latlon(120.0, -80.0)
+    east, north = local_offset(lat, lon, geo.origin[0], geo.origin[1])
+    assert (east, north) == pytest.approx((120.0, -80.0), abs=1e-3)
+
+
+# -- drive -----------------------------------------------------------------------------------
+def test_drive_slews_speed_within_its_limits() -> None:
+    drive = SkidSteerDrive(
+        0.2, 0.6, DriveLimits(accel_max=1.0, decel_max=2.0, yaw_rate_max=1.0, yaw_accel_max=4.0)
+    )
+    dt = 0.02
+    speeds = []
+    for _ in range(100):
+        drive.update(2.0, 3.0, drive.speed, drive.yaw_rate, dt)
+        speeds.append(drive.speed)
+    assert speeds[0] == pytest.approx(1.0 * dt)
+    assert speeds[-1] == pytest.approx(2.0)
+    assert max(b - a for a, b in itertools.pairwise(speeds)) <= 1.0 * dt + 1e-12
+    assert drive.yaw_rate == 1.0  # capped at yaw_rate_max
+    drive.update(-1.0, 0.0, drive.speed, drive.yaw_rate, dt)
+    assert drive.speed == pytest.approx(2.0 - 2.0 * dt)  # decelerates first, at decel_max
+    drive.update(0.0, 0.0, 0.0, 0.0, dt)
+    assert drive.speed == pytest.approx(2.0 - 4.0 * dt)
+
+
+# -- world -----------------------------------------------------------------------------------
+def test_world_reads_the_husky_and_spawns_where_told() -> None:
+    mission = load_mission(ROOT / "missions" / "warthog.yaml")
+    world = World(mission, pose(-20.0, 5.0, 0.6))
+    try:
+        assert world.wheel_radius == pytest.approx(0.17775)
+        assert world.track_width == pytest.approx(0.5708)
+        for _ in range(60):
+            world.step()
+        s = world.state()
+        assert (s.x, s.y, s.psi) == pytest.approx((-20.0, 5.0, 0.6), abs=0.01)
+        assert abs(s.v) < 0.01 and world.contacts() == ()
+    finally:
+        world.close()
+
+
+def test_world_builds_boxes_convex_and_concave_obstacles() -> None:
+    mission = _mission(
+        buildings=[
+            {"name": "box", "rect": {"xmin": 10.0, "xmax": 12.0, "ymin": -1.0, "ymax": 1.0}},
+            {"name": "wedge", "polygon": [[-10.0, 10.0], [-6.0, 10.0], [-8.0, 14.0]], "height": 2.0},
+            {"name": "ell", "polygon": [[x - 20.0, y - 15.0] for x, y in L_SHAPE]},
+        ],
+    )
+    world = World(mission, pose(0.0, 0.0, 0.0))
+    try:
+        hit = world.ray_hit((0.0, 0.0, 0.5), (20.0, 0.0, 0.5))
+        assert hit is not None and hit[0] == "box" and hit[1][0] == pytest.approx(10.0, abs=0.05)
+        hit = world.ray_hit((-8.0, 0.0, 0.5), (-8.0, 20.0, 0.5))
+        assert hit is not None and hit[0] == "wedge" and hit[1][1] == pytest.approx(10.0, abs=0.05)
+        assert world.ray_hit((-8.0, 0.0, 2.5), (-8.0, 20.0, 2.5)) is None  # above the 2 m wedge
+        # The L's notch is free, its arms are solid.
+        assert world.ray_hit((-18.0, -13.0, 0.5), (-18.0, -20.0, 0.5)) is not None
+        notch = world.ray_hit((-17.5, -10.0, 0.5), (-17.5, -13.5, 0.5))
+        assert notch is None
+    finally:
+        world.close()
+
+
+def test_spawn_inside_or_against_an_obstacle_is_refused() -> None:
+    mission = load_mission(ROOT / "missions" / "warthog.yaml")
+    with pytest.raises(SilError, match="central-building"):
+        check_spawn(mission, pose(0.0, 0.0, 0.0))
+    with pytest.raises(SilError, match="central-building"):
+        check_spawn(mission, pose(-8.3, 0.0, 0.0))
+    with pytest.raises(SilError, match=r"site\.bounds"):
+        check_spawn(mission, pose(31.8, 0.0, 0.0))
+
+
+def _locked_wheel_stop(world: World) -> float:
+    """Distance (m) the robot slides after its wheels lock at 1.5 m/s."""
+    speed = 1.5 / world.wheel_radius
+    world.set_wheel_speeds(speed, speed)
+    for _ in range(480):
+        world.step()
+    start = world.state().x
+    world.set_wheel_speeds(0.0, 0.0)
+    for _ in range(480):
+        world.step()
+    return world.state().x - start
+
+
+def test_gravel_patch_lowers_the_friction_under_each_wheel() -> None:
+    gravel = [
+        {"name": "gravel", "rect": {"xmin": -5.0, "xmax": 5.0, "ymin": -5.0, "ymax": 5.0}, "friction": 0.3}
+    ]
+    on_gravel = World(_mission(buildings=[], ground_patches=gravel), pose(0.0, -15.0, 0.0))
+    strip = {**gravel[0], "rect": {"xmin": -5.0, "xmax": 5.0, "ymin": -14.9, "ymax": -10.0}}
+    half = World(_mission(buildings=[], ground_patches=[strip]), pose(0.0, -15.0, 0.0))
+    plain = World(load_mission(ROOT / "missions" / "warthog.yaml"), pose(0.0, -15.0, 0.0))
+    try:
+        assert plain.wheel_friction() == (1.0, 1.0, 1.0, 1.0)
+        assert on_gravel.wheel_friction() == (1.0, 1.0, 1.0, 1.0)  # the patch is elsewhere
+        gravel_world = World(_mission(buildings=[], ground_patches=gravel), pose(0.0, 0.0, 0.0))
+        try:
+            assert gravel_world.wheel_friction() == (0.3, 0.3, 0.3, 0.3)
+            # Wheel by wheel: facing east at y=-15, only the left wheels (y=-14.71) are on a patch from y=-14.9.
+            assert half.wheel_friction() == (0.3, 0.3, 1.0, 1.0)
+            # Braking is friction-limited: about mu g, so 0.3 slides more than three times as far as 1.0.
+            assert _locked_wheel_stop(gravel_world) > 2.5 * _locked_wheel_stop(plain)
+        finally:
+            gravel_world.close()
+    finally:
+        for world in (on_gravel, half, plain):
+            world.close()
+
+
+def test_drive_tracks_a_commanded_turn_on_the_husky() -> None:
+    mission = load_mission(ROOT / "missions" / "warthog.yaml")
+    world = World(mission, pose(0.0, -15.0, 0.0))
+    drive = SkidSteerDrive(
+        world.wheel_radius, world.track_width, DriveLimits(1.0, 1.1, math.radians(120), math.radians(120))
+    )
+    try:
+        v, omega = [], []
+        for i in range(240 * 6):
+            if i % 5 == 0:  # a 48 Hz controller on a 240 Hz world
+                s = world.state()
+                wheels = drive.update(1.0, 0.5, s.v, s.omega, 5 * world.dt)
+                world.set_wheel_speeds(*wheels)
+            world.step()
+            if i >= 240 * 3:
+                s = world.state()
+                v.append(s.v)
+                omega.append(s.omega)
+        assert statistics.mean(v) == pytest.approx(1.0, abs=0.05)
+        assert statistics.mean(omega) == pytest.approx(0.5, abs=0.05)
+    finally:
+        world.close()

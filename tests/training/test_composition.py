@@ -1,0 +1,103 @@
+"""Whole-mission rollouts of a composition: chaining, hand-over of the robot's state, the interval."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from hlm.guarantee import clopper_pearson_lower
+from runtime.spec import Mission, load_mission
+from training.composition import clopper_pearson_interval, route_of, run_composition
+
+from .forkmission import write_fork
+
+
+@pytest.fixture(scope="module")
+def fork(tmp_path_factory: pytest.TempPathFactory) -> Mission:
+    return load_mission(write_fork(tmp_path_factory.mktemp("fork") / "fork.yaml"))
+
+
+def pursuit(observations: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+    """Head for the goal at 1.5 m/s, turning towards its bearing (a hand-written controller)."""
+    bearing = np.arctan2(observations[:, 1], observations[:, 0])
+    return np.stack([np.full(len(observations), 1.5), np.clip(2.0 * bearing, -1.0, 1.0)], axis=1)
+
+
+def standstill(observations: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+    return np.zeros((len(observations), 2))
+
+
+def test_route_follows_the_meta_policy() -> None:
+    successor = {"a": "s1", "b": "s2", "c": "goal", "d": "s1"}
+    assert route_of({"s0": "a", "s1": "b", "s2": "c"}, successor, "s0", "goal") == ("a", "b", "c")
+    with pytest.raises(ValueError, match="no subtask in state 's2'"):
+        route_of({"s0": "a", "s1": "b"}, successor, "s0", "goal")
+    with pytest.raises(ValueError, match="loops"):
+        route_of({"s0": "a", "s1": "b", "s2": "d"}, successor, "s0", "goal")
+
+
+def test_a_good_controller_completes_missions(fork: Mission) -> None:
+    result = run_composition(fork, ("b0", "b1"), {"b0": pursuit, "b1": pursuit}, rollouts=40, seed=1)
+    first, second = result.stages
+    assert first.started == 40
+    assert second.started == first.succeeded
+    assert result.successes == second.succeeded
+    assert result.success_rate >= 0.9
+    assert result.eval_hz == fork.rates.decision_hz
+
+
+def test_failures_stop_the_mission_at_that_subtask(fork: Mission) -> None:
+    result = run_composition(fork, ("b0", "b1"), {"b0": standstill, "b1": pursuit}, rollouts=10, seed=1)
+    first, second = result.stages
+    assert (first.started, first.succeeded, first.timeouts) == (10, 0, 10)
+    assert (second.started, result.successes) == (0, 0)
+
+
+def test_the_next_subtask_starts_where_the_robot_is(fork: Mission) -> None:
+    seen: list[npt.NDArray[np.float32]] = []
+
+    def recording(observations: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+        if not seen:
+            seen.append(observations.copy())
+        return pursuit(observations)
+
+    result = run_composition(fork, ("b0", "b1"), {"b0": pursuit, "b1": recording}, rollouts=20, seed=2)
+    first = seen[0]
+    assert len(first) == result.stages[0].succeeded
+    # Handed over inside b0's exit region (2.5 m around (-2, 0)), 8 m short of b1's goal, still moving.
+    distance_to_goal = np.hypot(first[:, 0], first[:, 1])
+    assert np.all((distance_to_goal >= 8.0 - 2.5 - 1e-6) & (distance_to_goal <= 8.0 + 2.5 + 1e-6))
+    assert np.all(first[:, 6] > 0.5)
+
+
+def test_same_seed_same_missions(fork: Mission) -> None:
+    policies = {"b0": pursuit, "b1": pursuit}
+    a = run_composition(fork, ("b0", "b1"), policies, rollouts=15, seed=5, eval_hz=40.0)
+    b = run_composition(fork, ("b0", "b1"), policies, rollouts=15, seed=5, eval_hz=40.0)
+    assert a == b
+    assert a.eval_hz == 40.0
+
+
+def test_clopper_pearson_interval() -> None:
+    lo, hi = clopper_pearson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(1 - 0.025 ** (1 / 10))
+    lo, hi = clopper_pearson_interval(10, 10)
+    assert lo == pytest.approx(0.025 ** (1 / 10)) and hi == 1.0
+    for k in (1, 37, 95):
+        lo, hi = clopper_pearson_interval(k, 100)
+        assert lo == pytest.approx(clopper_pearson_lower(k, 100, 0.975))
+        assert hi == pytest.approx(1 - clopper_pearson_interval(100 - k, 100)[0])
+        assert lo < k / 100 < hi
+    with pytest.raises(ValueError, match="trials"):
+        clopper_pearson_interval(0, 0)
+
+
+def test_interval_covers_at_its_level() -> None:
+    rng = np.random.default_rng(0)
+    p, n = 0.9, 50
+    covered = [lo <= p <= hi for lo, hi in (clopper_pearson_interval(int(k), n) for k in rng.binomial(n, p, 400))]
+    assert np.mean(covered) >= 0.95 - 3 * math.sqrt(0.95 * 0.05 / 400)
+

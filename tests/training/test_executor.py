@@ -1,0 +1,53 @@
+"""The executor seam: jobs run the same through the serial executor and the local process pool."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from training.errors import TrainingError
+from training.executor import SerialExecutor, available_cores, local_executor, make_executor, run_all
+
+
+def _worker_facts(tag: str) -> tuple[str, int, int]:
+    import torch
+
+    return tag, os.getpid(), torch.get_num_threads()
+
+
+def _fail(message: str) -> None:
+    raise TrainingError(message)
+
+
+def test_serial_executor_runs_in_process_and_keeps_order() -> None:
+    with SerialExecutor() as executor:
+        results = run_all(executor, _worker_facts, ["a", "b", "c"])
+    assert [r[0] for r in results] == ["a", "b", "c"]
+    assert {r[1] for r in results} == {os.getpid()}
+
+
+def test_failures_surface_from_result() -> None:
+    future = SerialExecutor().submit(_fail, "boom")
+    assert future.done()
+    with pytest.raises(TrainingError, match="boom"):
+        future.result()
+
+
+def test_local_pool_runs_jobs_in_workers_with_one_torch_thread() -> None:
+    with local_executor(workers=1) as executor:
+        results = run_all(executor, _worker_facts, ["x", "y"])
+    assert [r[0] for r in results] == ["x", "y"]
+    assert all(pid != os.getpid() for _, pid, _ in results)
+    assert {threads for _, _, threads in results} == {1}
+
+
+def test_default_pool_honours_the_available_cores() -> None:
+    executor = make_executor("local")
+    try:
+        assert executor._max_workers == available_cores()  # type: ignore[attr-defined]
+    finally:
+        executor.shutdown()
+    assert isinstance(make_executor("serial"), SerialExecutor)
+    with pytest.raises(TrainingError, match="executor: expected one of local, serial, got 'cluster'"):
+        make_executor("cluster")

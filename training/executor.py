@@ -1,0 +1,83 @@
+"""The executor seam: training and estimation jobs go through one `concurrent.futures`-style interface.
+
+A job is a picklable request (`training.ppo.TrainJob`, `training.estimate.EstimateJob`)
+and a top-level function that runs it, so any `Executor` can take it: the local
+process pool (default), the in-process serial executor (tests, debugging), or a
+distributed engine later, without touching the training code.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from typing import Any, TypeVar
+
+from training.errors import TrainingError
+
+Job = TypeVar("Job")
+Result = TypeVar("Result")
+
+EXECUTOR_KINDS = ("local", "serial")
+
+
+class SerialExecutor(Executor):
+    """Runs each job in this process at submit time; the future is done when `submit` returns."""
+
+    def submit(self, fn: Callable[..., Result], /, *args: Any, **kwargs: Any) -> Future[Result]:
+        future: Future[Result] = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as exc:  # the caller sees it from future.result(), as with a pool
+            future.set_exception(exc)
+        return future
+
+
+def available_cores() -> int:
+    """Cores this process may run on (the affinity mask, not the machine's count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _init_worker(torch_threads: int) -> None:
+    # Before torch loads in this worker: one intra-op thread pool of the given size, no oversubscription.
+    os.environ["OMP_NUM_THREADS"] = str(torch_threads)
+    os.environ["MKL_NUM_THREADS"] = str(torch_threads)
+    import torch
+
+    torch.set_num_threads(torch_threads)
+    torch.set_num_interop_threads(torch_threads)
+
+
+def local_executor(workers: int | None = None, torch_threads: int = 1) -> ProcessPoolExecutor:
+    """A process pool of `workers` (default: the available cores), each with `torch_threads` torch threads.
+
+    Workers are spawned, not forked: forking a process that has started torch's
+    thread pools can deadlock the child.
+    """
+    count = workers if workers is not None else available_cores()
+    if count < 1:
+        msg = f"workers: must be >= 1, got {count}"
+        raise TrainingError(msg)
+    return ProcessPoolExecutor(
+        max_workers=count,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(torch_threads,),
+    )
+
+
+def make_executor(kind: str = "local", workers: int | None = None) -> Executor:
+    """`local` (process pool over the available cores) or `serial` (in this process)."""
+    if kind == "local":
+        return local_executor(workers)
+    if kind == "serial":
+        return SerialExecutor()
+    msg = f"executor: expected one of {', '.join(EXECUTOR_KINDS)}, got {kind!r}"
+    raise TrainingError(msg)
+
+
+def run_all(executor: Executor, fn: Callable[[Job], Result], jobs: Sequence[Job]) -> list[Result]:
+    """Submit every job, then collect the results in job order (the first failure is raised)."""
+    futures = [executor.submit(fn, job) for job in jobs]
+    return [future.result() for future in futures]

@@ -1,0 +1,48 @@
+"""Mission files as the training stack loads them: the file's own checks, then the HLM's.
+
+`runtime.spec.load_mission` validates the file itself (types, ranges, references);
+composability of the subtasks and compatibility with the task are the HLM's
+definitions (`hlm.subtasks`), checked here on top, so every training entry point
+starts from a mission the planner can use.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hlm.errors import HlmError
+from hlm.subtasks import Subtask, Task, check_compatible, check_composable
+from runtime.errors import ConfigError
+from runtime.spec import Mission, load_mission
+
+
+def hlm_subtasks(mission: Mission) -> tuple[Subtask, ...]:
+    """The mission's subtasks as `hlm` sees them (the regions are `runtime.regions.PoseRegion`s)."""
+    return tuple(Subtask(s.id, s.entry, s.exit, s.max_duration) for s in mission.subtasks)
+
+
+def hlm_task(mission: Mission) -> Task:
+    initial = mission.task.initial
+    return Task((initial.x, initial.y, initial.psi), mission.task.target, mission.task.delta)
+
+
+def hlm_state_names(mission: Mission) -> dict[str, str]:
+    """Subtask id -> the waypoint its exit lands on, to name HLM states (`hlm.model.hlm_from_geometry`)."""
+    return {s.id: s.end for s in mission.subtasks}
+
+
+def load_checked_mission(path: str | Path) -> Mission:
+    """Load a mission file and check it is composable and compatible with its task.
+
+    Raises `runtime.errors.ConfigError` (exit code 2) with the file name in front
+    of the spec's or the HLM's message (which names the subtasks involved).
+    """
+    mission = load_mission(path)
+    subtasks = hlm_subtasks(mission)
+    try:
+        check_composable(subtasks)
+        check_compatible(subtasks, hlm_task(mission))
+    except HlmError as exc:
+        msg = f"{mission.path}: {exc}"
+        raise ConfigError(msg) from exc
+    return mission

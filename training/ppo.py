@@ -1,0 +1,283 @@
+"""PPO training of one subtask policy (Stable-Baselines3), saved with a model card.
+
+The paper's setup: SB3 PPO with its default hyperparameters and an MlpPolicy of
+two hidden layers of 64 tanh units for both policy and value. One deliberate
+change of form, not of substance: the rollout is collected from `PpoSettings.n_envs`
+robots of the native batched `SubtaskVecEnv` for `n_steps` each, with
+n_envs * n_steps = 2048, SB3's default rollout size, so every update sees the
+same amount of data as with the defaults, only gathered in far fewer policy calls.
+
+A model is `<name>.zip` (SB3) plus `<name>.json` (its `ModelCard`: steps trained,
+seed, the hash of the subtask's MDP, rates and action bounds). Training an
+existing model resumes it (weights, optimiser state, step count), and refuses
+if the mission has changed the subtask under it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import stable_baselines3
+import torch
+from stable_baselines3 import PPO
+
+from runtime.observation import OBS_VERSION
+from runtime.spec import Mission, load_mission
+from training.envs import SubtaskVecEnv
+from training.errors import TrainingError
+
+CARD_SCHEMA = "vcrl.model-card/1"
+
+
+@dataclass(frozen=True)
+class PpoSettings:
+    """How a subtask is trained; the defaults are the project's reference setup."""
+
+    n_envs: int = 8
+    """Robots in the batched env (rollout size n_envs * n_steps)."""
+    n_steps: int = 256
+    """Steps per robot per rollout: 8 * 256 = 2048, SB3's default rollout size."""
+    torch_threads: int = 1
+    """The 64x64 MLP is too small for intra-op threads to pay off; the cores serve parallel jobs."""
+    hyperparameters: dict[str, float | int] = field(default_factory=dict)
+    """Overrides of SB3's PPO defaults (none in the reference setup)."""
+
+
+@dataclass(frozen=True)
+class ModelCard:
+    """The sidecar record of a saved model."""
+
+    schema: str
+    mission: str
+    """Mission name."""
+    mission_path: str
+    subtask: str
+    subtask_hash: str
+    """`subtask_hash(mission, subtask)` at training time."""
+    seed: int
+    steps: int
+    """Environment steps (decisions) trained so far, over all sessions."""
+    train_seconds: float
+    """Wall time spent training, over all sessions."""
+    decision_hz: float
+    control_hz: float
+    obs_version: str
+    action_low: tuple[float, float]
+    """Physical command bounds (v_min, omega_min) that action -1 maps to."""
+    action_high: tuple[float, float]
+    """Physical command bounds (v_max, omega_max) that action +1 maps to."""
+    n_envs: int
+    n_steps: int
+    hyperparameters: dict[str, float | int]
+    versions: dict[str, str]
+
+
+def subtask_hash(mission: Mission, subtask_id: str) -> str:
+    """sha256 over everything that defines the subtask's MDP.
+
+    The entry and exit regions and max duration, the site (bounds, obstacles), the
+    robot (bounds, footprint, dynamics), the rates, the reward weights and the
+    observation version: a model trained under one of these does not carry over
+    to another.
+    """
+    subtask = mission.subtask(subtask_id)
+    site = mission.site
+    content = {
+        "entry": asdict(subtask.entry),
+        "exit": asdict(subtask.exit),
+        "max_duration": subtask.max_duration,
+        "bounds": asdict(site.bounds),
+        "obstacles": [[o.kind, [list(v) for v in o.vertices]] for o in site.obstacles],
+        "robot": asdict(mission.robot),
+        "rates": asdict(mission.rates),
+        "reward": asdict(mission.reward),
+        "obs_version": OBS_VERSION,
+    }
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+
+
+def card_path(model_path: str | Path) -> Path:
+    """The sidecar of `<name>.zip`: `<name>.json`."""
+    return Path(model_path).with_suffix(".json")
+
+
+def read_card(model_path: str | Path) -> ModelCard:
+    path = card_path(model_path)
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        msg = f"{path}: cannot read the model card: {exc}"
+        raise TrainingError(msg) from exc
+    if not isinstance(raw, dict) or raw.get("schema") != CARD_SCHEMA:
+        msg = f"{path}: schema: expected {CARD_SCHEMA!r}, got {raw.get('schema') if isinstance(raw, dict) else raw!r}"
+        raise TrainingError(msg)
+    raw["action_low"] = tuple(raw["action_low"])
+    raw["action_high"] = tuple(raw["action_high"])
+    try:
+        return ModelCard(**raw)
+    except TypeError as exc:
+        msg = f"{path}: not a model card: {exc}"
+        raise TrainingError(msg) from exc
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _check_card(card: ModelCard, mission: Mission, subtask_id: str, model_path: Path) -> None:
+    if card.subtask != subtask_id:
+        msg = f"{card_path(model_path)}: subtask: expected {subtask_id!r}, got {card.subtask!r}"
+        raise TrainingError(msg)
+    expected = subtask_hash(mission, subtask_id)
+    if card.subtask_hash != expected:
+        msg = (
+            f"{card_path(model_path)}: subtask_hash: the model was trained for another definition of "
+            f"{subtask_id} (geometry, robot, rates or reward changed in {mission.path}); train a new model"
+        )
+        raise TrainingError(msg)
+
+
+def new_model(mission: Mission, subtask_id: str, seed: int, settings: PpoSettings | None = None) -> PPO:
+    """An untrained PPO model on a fresh batched env of the subtask."""
+    settings = settings or PpoSettings()
+    torch.set_num_threads(settings.torch_threads)
+    overrides: dict[str, Any] = dict(settings.hyperparameters)
+    env = SubtaskVecEnv(mission, subtask_id, settings.n_envs, seed=seed)
+    return PPO(
+        "MlpPolicy",
+        env,
+        n_steps=settings.n_steps,
+        policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": torch.nn.Tanh},
+        seed=seed,
+        device="cpu",
+        verbose=0,
+        **overrides,
+    )
+
+
+def load_model(model_path: str | Path, mission: Mission | None = None) -> tuple[PPO, ModelCard]:
+    """A saved model and its card; with `mission`, refuses a model of another subtask definition.
+
+    The model comes back without an env (enough to predict); `train` attaches one.
+    """
+    model_path = Path(model_path)
+    card = read_card(model_path)
+    if mission is not None:
+        _check_card(card, mission, card.subtask, model_path)
+    if not model_path.is_file():
+        msg = f"{model_path}: no such model file"
+        raise TrainingError(msg)
+    return PPO.load(model_path, device="cpu"), card
+
+
+def train(
+    mission: Mission,
+    subtask_id: str,
+    steps: int,
+    model_path: str | Path,
+    seed: int = 0,
+    settings: PpoSettings | None = None,
+) -> ModelCard:
+    """Train the subtask's model at `model_path` (`.zip`) for `steps` more env steps.
+
+    Starts a new model when none is there, otherwise resumes the saved one (same
+    subtask definition required). PPO trains in whole rollouts, so the step count
+    reached is rounded up to a multiple of n_envs * n_steps. `settings` apply to a
+    new model; a resumed one keeps those it was created with. Returns the new card.
+    """
+    settings = settings or PpoSettings()
+    model_path = Path(model_path)
+    if model_path.suffix != ".zip":
+        msg = f"{model_path}: a model path must end in .zip"
+        raise TrainingError(msg)
+    if steps < 0:
+        msg = f"steps: must be >= 0, got {steps}"
+        raise TrainingError(msg)
+    torch.set_num_threads(settings.torch_threads)
+    if model_path.exists():
+        previous = read_card(model_path)
+        _check_card(previous, mission, subtask_id, model_path)
+        env = SubtaskVecEnv(mission, subtask_id, previous.n_envs)
+        model = PPO.load(model_path, env=env, device="cpu")
+        # A distinct, reproducible seed per session: the same (seed, steps so far) gives the same run.
+        model.set_random_seed(previous.seed + previous.steps)
+        seed = previous.seed
+        spent = previous.train_seconds
+        hyperparameters = previous.hyperparameters
+    else:
+        model = new_model(mission, subtask_id, seed, settings)
+        spent = 0.0
+        hyperparameters = dict(settings.hyperparameters)
+    started = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    spent += time.perf_counter() - started
+    model_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = model_path.with_name(model_path.stem + ".tmp.zip")
+    model.save(tmp)
+    os.replace(tmp, model_path)
+    card = _card(mission, subtask_id, model, seed, spent, hyperparameters)
+    _write_atomic(card_path(model_path), (json.dumps(asdict(card), indent=2) + "\n").encode())
+    return card
+
+
+def _card(
+    mission: Mission,
+    subtask_id: str,
+    model: PPO,
+    seed: int,
+    spent: float,
+    hyperparameters: dict[str, float | int],
+) -> ModelCard:
+    robot = mission.robot
+    env = model.get_env()
+    assert isinstance(env, SubtaskVecEnv)
+    return ModelCard(
+        schema=CARD_SCHEMA,
+        mission=mission.name,
+        mission_path=str(mission.path),
+        subtask=subtask_id,
+        subtask_hash=subtask_hash(mission, subtask_id),
+        seed=seed,
+        steps=int(model.num_timesteps),
+        train_seconds=round(spent, 3),
+        decision_hz=mission.rates.decision_hz,
+        control_hz=mission.rates.control_hz,
+        obs_version=OBS_VERSION,
+        action_low=(robot.v_min, robot.omega_min),
+        action_high=(robot.v_max, robot.omega_max),
+        n_envs=env.num_envs,
+        n_steps=int(model.n_steps),
+        hyperparameters=hyperparameters,
+        versions={
+            "stable_baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__,
+            "numpy": np.__version__,
+        },
+    )
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """A picklable training job for `training.executor`: `train(...)` on the mission file at `mission_path`."""
+
+    mission_path: str
+    subtask: str
+    steps: int
+    model_path: str
+    seed: int = 0
+    settings: PpoSettings = field(default_factory=PpoSettings)
+
+
+def run_train_job(job: TrainJob) -> ModelCard:
+    return train(
+        load_mission(job.mission_path), job.subtask, job.steps, job.model_path, job.seed, job.settings
+    )

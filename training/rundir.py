@@ -1,0 +1,456 @@
+"""The run directory of `vcrl train`: everything a run produced, and its resumable state.
+
+Layout (schema `vcrl.run/1`, shared with `vcrl export` and `vcrl plot`):
+
+    RUNDIR/run.json                      what was run: mission (path, sha256, name), seed, budget scale, status
+    RUNDIR/mission.yaml                  the mission file the run used
+    RUNDIR/state.json                    the loop's state, rewritten after every completed job, estimate or solve
+    RUNDIR/subtasks/<id>/model.zip       the subtask's latest SB3 model, with its card model.json
+    RUNDIR/subtasks/<id>/jobs/NN/        the working copy of the subtask's NN-th training job (kept: one model per job)
+    RUNDIR/subtasks/<id>/estimates.jsonl one line per estimate of the subtask
+    RUNDIR/solves/NNNN.json              every HLM solve, inputs and outputs
+    RUNDIR/schedule.jsonl                one line per training job
+    RUNDIR/final.json, report.md, report.json, plots/*.png
+
+Every file is written atomically (temporary file in the same directory, fsync, rename),
+so a run killed at any instant leaves each file either old or new, never torn. The
+state is the single source of truth: the `.jsonl` views are rewritten whole from it.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
+from datetime import datetime, timezone
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+from training.errors import TrainingError
+
+RUN_SCHEMA = "vcrl.run/1"
+STATE_SCHEMA = "vcrl.run-state/1"
+LOCK_NAME = ".lock"
+
+
+# --- atomic files -------------------------------------------------------------------------
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return  # not every platform opens directories; the rename is still atomic
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Replace `path` with `data` in one step: a reader sees the old or the new file, never a part."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as out:
+            out.write(data)
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def write_json_atomic(path: Path, value: Any) -> None:
+    write_bytes_atomic(path, (json.dumps(value, indent=2, sort_keys=False) + "\n").encode("utf-8"))
+
+
+def write_jsonl_atomic(path: Path, rows: Iterable[Mapping[str, Any]]) -> None:
+    write_bytes_atomic(path, "".join(json.dumps(dict(row), sort_keys=False) + "\n" for row in rows).encode("utf-8"))
+
+
+def copy_atomic(source: Path, destination: Path) -> None:
+    write_bytes_atomic(destination, source.read_bytes())
+
+
+def read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        msg = f"{path}: cannot read: {exc.strerror or exc}"
+        raise TrainingError(msg) from exc
+    except json.JSONDecodeError as exc:
+        msg = f"{path}: not valid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}"
+        raise TrainingError(msg) from exc
+
+
+def sha256_file(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def vcrl_version() -> str:
+    try:
+        return version("vcrl")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+# --- the loop's state ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EstimateRecord:
+    """One success estimate of a subtask's model (a line of estimates.jsonl)."""
+
+    steps: int
+    """Training steps of the model estimated."""
+    successes: int
+    trials: int
+    p_hat: float
+    failures: dict[str, int]
+    """Failure causes: {"timeout": n, "collision": n}."""
+    eval_hz: float
+    seed: int
+    source: str = "lowfi"
+
+
+@dataclass(frozen=True)
+class ReuseRecord:
+    """Where a subtask's starting policy came from when the run reused an earlier one."""
+
+    run: str
+    """The earlier run directory."""
+    subtask: str
+    """The id the subtask had there (identity is by geometry, so it may differ)."""
+    steps: int
+    """Training steps the policy had: steps this run did not have to spend."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """A training job: train `subtask` for `steps` more env steps (its `index`-th job in this run)."""
+
+    subtask: str
+    index: int
+    steps: int
+    round: int
+    reason: str
+    seed: int
+    """Seed of a new model; a resumed model reseeds itself from its own seed and step count."""
+
+
+@dataclass(frozen=True)
+class ScheduleEntry:
+    """A completed training job (a line of schedule.jsonl)."""
+
+    subtask: str
+    start_step: int
+    steps: int
+    """Env steps this job trained (PPO trains in whole rollouts, so at least those asked)."""
+    wall_s: float
+    round: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class SubtaskState:
+    id: str
+    steps: int = 0
+    """Training steps of the installed model; 0 means no model."""
+    jobs: int = 0
+    """Training jobs completed in this run."""
+    model_sha256: str | None = None
+    exhausted: bool = False
+    """The training budget is spent: the plan may not ask for more than the estimate."""
+    reused: ReuseRecord | None = None
+    estimates: tuple[EstimateRecord, ...] = ()
+
+    @property
+    def latest(self) -> EstimateRecord | None:
+        return self.estimates[-1] if self.estimates else None
+
+    @property
+    def needs_estimate(self) -> bool:
+        """A model whose current version has not been estimated yet."""
+        return self.steps > 0 and (self.latest is None or self.latest.steps != self.steps)
+
+
+@dataclass(frozen=True)
+class LoopState:
+    """Everything the loop has done; rewritten atomically after every completed unit of work."""
+
+    subtasks: dict[str, SubtaskState]
+    solves: int = 0
+    """Solves recorded in solves/ (the next one gets this index)."""
+    round: int = 0
+    """Training rounds decided so far."""
+    pending: tuple[Job, ...] = ()
+    """Jobs decided by the last solve and not finished yet."""
+    schedule: tuple[ScheduleEntry, ...] = ()
+    status: str = "running"
+    """'running', 'trained' (the loop met the spec), 'done' (checked and reported) or 'failed'."""
+    message: str = ""
+    wall_s: float = 0.0
+    """Wall time over all sessions of the run, up to the last save."""
+    composition: dict[str, Any] | None = None
+    reuse_done: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def subtask(self, subtask_id: str) -> SubtaskState:
+        return self.subtasks[subtask_id]
+
+    def with_subtask(self, record: SubtaskState) -> LoopState:
+        return replace(self, subtasks={**self.subtasks, record.id: record})
+
+    def to_json(self) -> dict[str, Any]:
+        tree = asdict(self)
+        tree["subtasks"] = [asdict(s) for s in self.subtasks.values()]
+        return {"schema": STATE_SCHEMA, **tree}
+
+    @staticmethod
+    def from_json(tree: Any, origin: Path) -> LoopState:
+        if not isinstance(tree, dict) or tree.get("schema") != STATE_SCHEMA:
+            got = tree.get("schema") if isinstance(tree, dict) else tree
+            msg = f"{origin}: schema: expected {STATE_SCHEMA!r}, got {got!r}"
+            raise TrainingError(msg)
+        try:
+            subtasks = {}
+            for s in tree["subtasks"]:
+                reused = ReuseRecord(**s["reused"]) if s["reused"] else None
+                estimates = tuple(EstimateRecord(**e) for e in s["estimates"])
+                subtasks[s["id"]] = SubtaskState(**{**s, "reused": reused, "estimates": estimates})
+            return LoopState(
+                subtasks=subtasks,
+                solves=tree["solves"],
+                round=tree["round"],
+                pending=tuple(Job(**j) for j in tree["pending"]),
+                schedule=tuple(ScheduleEntry(**e) for e in tree["schedule"]),
+                status=tree["status"],
+                message=tree["message"],
+                wall_s=tree["wall_s"],
+                composition=tree["composition"],
+                reuse_done=tree["reuse_done"],
+                extra=tree["extra"],
+            )
+        except (KeyError, TypeError) as exc:
+            msg = f"{origin}: not a loop state of this vcrl version: {exc}"
+            raise TrainingError(msg) from exc
+
+
+# --- the directory ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """run.json: what this run is, so a resume can refuse to continue a different one."""
+
+    mission: str
+    mission_sha256: str
+    mission_name: str
+    seed: int
+    budget_scale: float
+    created_utc: str
+    status: str
+    reused_from: str | None
+    vcrl_version: str
+    schema: str = RUN_SCHEMA
+
+
+class RunDir:
+    """Paths and atomic writes of one run directory."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    # paths
+    @property
+    def run_json(self) -> Path:
+        return self.root / "run.json"
+
+    @property
+    def mission_yaml(self) -> Path:
+        return self.root / "mission.yaml"
+
+    @property
+    def state_json(self) -> Path:
+        return self.root / "state.json"
+
+    @property
+    def schedule_jsonl(self) -> Path:
+        return self.root / "schedule.jsonl"
+
+    @property
+    def final_json(self) -> Path:
+        return self.root / "final.json"
+
+    @property
+    def plots(self) -> Path:
+        return self.root / "plots"
+
+    def subtask_dir(self, subtask_id: str) -> Path:
+        return self.root / "subtasks" / subtask_id
+
+    def model_zip(self, subtask_id: str) -> Path:
+        return self.subtask_dir(subtask_id) / "model.zip"
+
+    def model_json(self, subtask_id: str) -> Path:
+        return self.subtask_dir(subtask_id) / "model.json"
+
+    def job_dir(self, subtask_id: str, index: int) -> Path:
+        return self.subtask_dir(subtask_id) / "jobs" / f"{index:02d}"
+
+    def estimates_jsonl(self, subtask_id: str) -> Path:
+        return self.subtask_dir(subtask_id) / "estimates.jsonl"
+
+    def solve_json(self, index: int) -> Path:
+        return self.root / "solves" / f"{index:04d}.json"
+
+    @contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold the directory for one `vcrl train` at a time (released by the OS if the process dies)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / LOCK_NAME, "a+") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = handle.read().strip() or "another process"
+                msg = f"{self.root}: in use by another vcrl train (pid {holder}); wait for it or use a new --out"
+                raise TrainingError(msg) from None
+            handle.seek(0)
+            handle.truncate()
+            handle.write(str(os.getpid()))
+            handle.flush()
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+    # run.json
+    def exists(self) -> bool:
+        return self.run_json.is_file()
+
+    def info(self) -> RunInfo:
+        tree = read_json(self.run_json)
+        if not isinstance(tree, dict) or tree.get("schema") != RUN_SCHEMA:
+            got = tree.get("schema") if isinstance(tree, dict) else tree
+            msg = f"{self.run_json}: schema: expected {RUN_SCHEMA!r}, got {got!r}"
+            raise TrainingError(msg)
+        try:
+            return RunInfo(**tree)
+        except TypeError as exc:
+            msg = f"{self.run_json}: not a run description: {exc}"
+            raise TrainingError(msg) from exc
+
+    def start(
+        self, mission_path: Path, mission_name: str, seed: int, budget_scale: float, reused_from: str | None
+    ) -> bool:
+        """Start the run, or check that the one already here is the same; True when resuming.
+
+        A resume must be the same run (same mission content, seed, budget scale, reuse
+        source): anything else would mix two runs' work in one directory.
+        """
+        mission_sha = sha256_file(mission_path)
+        wanted = {"mission_sha256": mission_sha, "seed": seed, "budget_scale": budget_scale, "reused_from": reused_from}
+        if self.exists():
+            info = self.info()
+            for name, value in wanted.items():
+                found = getattr(info, name)
+                if found != value:
+                    msg = (
+                        f"{self.run_json}: {name}: this directory holds another run "
+                        f"(expected {value!r} to resume it, found {found!r}); use a new --out"
+                    )
+                    raise TrainingError(msg)
+            self._copy_mission(mission_path, mission_sha)
+            return True
+        if self.root.exists() and any(p.name != LOCK_NAME for p in self.root.iterdir()):
+            msg = f"{self.root}: exists and is not a run directory (no run.json); use a new --out"
+            raise TrainingError(msg)
+        info = RunInfo(
+            mission=str(mission_path),
+            mission_sha256=mission_sha,
+            mission_name=mission_name,
+            seed=seed,
+            budget_scale=budget_scale,
+            created_utc=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            status="running",
+            reused_from=reused_from,
+            vcrl_version=vcrl_version(),
+        )
+        write_json_atomic(self.run_json, asdict(info))
+        self._copy_mission(mission_path, mission_sha)
+        return False
+
+    def _copy_mission(self, mission_path: Path, mission_sha: str) -> None:
+        # Also on resume: a run killed between run.json and this copy still gets it.
+        if not self.mission_yaml.is_file() or sha256_file(self.mission_yaml) != mission_sha:
+            copy_atomic(mission_path, self.mission_yaml)
+
+    def set_status(self, status: str) -> None:
+        write_json_atomic(self.run_json, asdict(replace(self.info(), status=status)))
+
+    # state
+    def load_state(self) -> LoopState | None:
+        if not self.state_json.is_file():
+            return None
+        return LoopState.from_json(read_json(self.state_json), self.state_json)
+
+    def save_state(self, state: LoopState) -> None:
+        """Commit the state, then refresh the .jsonl views derived from it."""
+        write_json_atomic(self.state_json, state.to_json())
+        write_jsonl_atomic(self.schedule_jsonl, (asdict(e) for e in state.schedule))
+        for record in state.subtasks.values():
+            path = self.estimates_jsonl(record.id)
+            if record.estimates or path.exists():
+                write_jsonl_atomic(path, (asdict(e) for e in record.estimates))
+
+    def write_solve(self, index: int, inputs: Mapping[str, Any], outputs: Mapping[str, Any]) -> None:
+        write_json_atomic(self.solve_json(index), {"index": index, "inputs": dict(inputs), "outputs": dict(outputs)})
+
+    def read_solve(self, index: int) -> dict[str, Any]:
+        tree = read_json(self.solve_json(index))
+        if not isinstance(tree, dict) or "outputs" not in tree:
+            msg = f"{self.solve_json(index)}: outputs: expected a solve record, got {tree!r}"
+            raise TrainingError(msg)
+        return tree
+
+    # models
+    def install_model(self, subtask_id: str, source_zip: Path) -> str:
+        """Make a job's (or reused) model the subtask's latest, card included; returns its sha256.
+
+        The card is copied before the model and each is atomic, so a reader holding the
+        state's sha256 can tell a half-installed pair (and the loop re-installs it).
+        """
+        copy_atomic(source_zip.with_suffix(".json"), self.model_json(subtask_id))
+        copy_atomic(source_zip, self.model_zip(subtask_id))
+        return sha256_file(self.model_zip(subtask_id))
+
+    def installed_sha256(self, subtask_id: str) -> str | None:
+        path = self.model_zip(subtask_id)
+        return sha256_file(path) if path.is_file() else None
+
+    def prepare_job(self, job: Job) -> Path:
+        """A fresh working copy for the job: the subtask's latest model (if any); returns its model path.
+
+        A job killed half-way is redone from here: its directory is emptied and
+        refilled from the installed model, which only a completed job replaces.
+        """
+        directory = self.job_dir(job.subtask, job.index)
+        if directory.exists():
+            shutil.rmtree(directory)
+        directory.mkdir(parents=True)
+        model = directory / "model.zip"
+        if self.model_zip(job.subtask).is_file():
+            shutil.copyfile(self.model_json(job.subtask), model.with_suffix(".json"))
+            shutil.copyfile(self.model_zip(job.subtask), model)
+        return model
