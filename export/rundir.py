@@ -224,9 +224,9 @@ def _read_card(path: Path, spec: SubtaskSpec, mission: Mission, model_path: Path
         msg = f"{model_path}: missing (the model of {spec.id}, on the plan's path)"
         raise ExportError(msg)
     sha256 = file_sha256(model_path)
-    # Cards of the rundir format carry the model's hash; a mismatch means the model changed after its card.
+    # Cards carry the model's hash (empty in older cards); a mismatch means the model changed after its card.
     recorded = card.tree.get("model_sha256") if isinstance(card.tree, dict) else None
-    if recorded is not None and recorded != sha256:
+    if recorded and recorded != sha256:
         raise card.fail("model_sha256", f"{sha256} (the sha256 of {model_path.name})", recorded)
     return card.integer("steps"), sha256
 

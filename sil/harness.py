@@ -29,11 +29,18 @@ run reports (`FaultResult`):
 
 Per-subtask outcomes come from the record's events through `sil.assess` (the daemon's
 JSON log when the record is unreadable). An attempt that was running when a fault was
-injected is no trial of its policy and is left out of the outcome data.
+injected is no trial of its policy and is left out of the outcome data; so are the fault
+matrix's runs, which all start at the entry centre rather than from sampled poses.
+
+Exit status (`HarnessReport.passed`): without faults, the success rate must reach the
+bundle's threshold (1 - delta, what the HLM planned for; all N runs succeeding would ask
+more than the requirement, and a Clopper-Pearson lower bound >= 0.95 needs 72 of 72).
+With faults, every fault's safety checks must hold; the missions are expected to end.
 """
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import itertools
 import json
@@ -51,7 +58,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, cast
 
 from sil.errors import SilError
 from sil.faults import KINDS, ZERO_SPEED, make_fault
@@ -188,14 +195,13 @@ class MatrixCase:
     on_stale: str = "fault"
 
 
-def matrix_cases(personality: str = "ardupilot") -> tuple[MatrixCase, ...]:
+def matrix_cases() -> tuple[MatrixCase, ...]:
     """Every fault class once, 1 s into the mission; plus a freeze under `--on-stale pause`.
 
     The cut (0.3 s) is shorter than the daemon's 0.5 s zero burst after a fault, so
     its zeros arrive the moment the link is back; the kill row shows what stops the
-    vehicle when nothing can come from the companion.
+    vehicle when nothing can come from the companion. HOLD exists in both personalities.
     """
-    del personality  # both personalities have HOLD
     return (
         MatrixCase("freeze", (FaultPlan("freeze", 1.0, 1.0),)),
         MatrixCase("stuck", (FaultPlan("stuck", 1.0, 1.0),)),
@@ -698,6 +704,9 @@ def run_once(ctx: HarnessContext, index: int, faults: Sequence[FaultPlan] = (), 
             _wait_for_halt(control, vehicle, not_before, time.monotonic() + (KILL_HALT_LIMIT if killed else HALT_LIMIT))
         result.exit_code = daemon.wait(STOP_GRACE) if daemon.running else daemon.proc.poll()
         daemon.close()
+        if result.exit_code == 2:  # the bundle was checked already: refused options are the harness's fault
+            msg = f"vcrl run refused its configuration (exit 2): {daemon.stderr_tail()}"
+            raise HarnessFault(msg)
         vehicle_code = vehicle.stop()
         vehicle.close()
         stopped = [r for r in vehicle.records if r.get("stopped")]
@@ -798,7 +807,7 @@ def _assess(ctx: HarnessContext, result: RunResult, log: list[Json], injections:
     truth = read_truth_log(result.paths["truth_log"])
     record, record_info = _read_record(Path(result.paths["record"]), killed, summary, events)
     result.record = record_info
-    fault_windows = _fault_windows(result, injections)
+    fault_windows = _fault_starts(result, injections)
     result.attempts = _attempts(ctx, record, events, fault_windows, result)
     if record is not None:
         result.latency = _latency(record, truth)
@@ -864,8 +873,6 @@ def check_record(record: Any, summary: Json | None, events: Sequence[Json]) -> l
 
 
 def _nearest(sorted_values: Sequence[float], value: float) -> int | None:
-    import bisect
-
     if not sorted_values:
         return None
     k = bisect.bisect_left(sorted_values, value)
@@ -873,7 +880,7 @@ def _nearest(sorted_values: Sequence[float], value: float) -> int | None:
     return min(candidates, key=lambda j: abs(sorted_values[j] - value))
 
 
-def _fault_windows(result: RunResult, injections: Sequence[_Injection]) -> list[float]:
+def _fault_starts(result: RunResult, injections: Sequence[_Injection]) -> list[float]:
     """Wall times at which an injected fault began (read from the vehicle's fault records)."""
     starts = []
     records = {r["id"]: r for r in result.vehicle.get("faults", [])}
@@ -923,9 +930,9 @@ def _percentiles(values: Sequence[float]) -> Json | None:
             "max": ordered[-1] * 1e3, "mean": sum(ordered) / n * 1e3}
 
 
-def command_transits(record: Any, truth: Sequence[Json]) -> list[float | None] | None:
-    """Per record tick: the command's trip from the daemon to the vehicle (s), None per tick not matched;
-    None overall when the ticks cannot be paired with the vehicle's arrivals.
+def command_transits(record: Any, truth: Sequence[Json]) -> list[float] | None:
+    """Per record tick: the command's trip from the daemon to the vehicle (s); None when the
+    ticks cannot be paired with the vehicle's arrivals.
 
     The vehicle logs every command in arrival order (none is lost on an unimpaired
     loopback link), the record one per tick in the same order; the pairing is checked
@@ -955,9 +962,8 @@ def _latency(record: Any, truth: Sequence[Json]) -> Json:
     transits = command_transits(record, truth)
     out: Json = {"telemetry_age_ms": _percentiles(ages), "command_transit_ms": None, "end_to_end_ms": None}
     if transits is not None:
-        paired = [(tick, trip) for tick, trip in zip(record.diagnostics, transits, strict=True) if trip is not None]
-        out["command_transit_ms"] = _percentiles([trip for _, trip in paired])
-        out["end_to_end_ms"] = _percentiles([tick["obs_age"] + trip for tick, trip in paired
+        out["command_transit_ms"] = _percentiles(transits)
+        out["end_to_end_ms"] = _percentiles([tick["obs_age"] + trip for tick, trip in zip(record.diagnostics, transits, strict=True)
                                              if tick.get("obs_age") is not None and _is_motion(tick.get("command"))])
     return out
 
@@ -1014,7 +1020,7 @@ def _fault_result(ctx: HarnessContext, result: RunResult, injection: _Injection,
                                    and _is_motion([a["speed"], a["yaw_rate"]]))
     if record is not None:
         out.record_stale_ticks = stale_ticks(record, stale_after)
-    _checks(out, plan, result, stale_after)
+    _checks(out, plan, result, stale_after, link_delays(config.link))
     return out
 
 
@@ -1043,7 +1049,7 @@ def _stopped_by(plan: FaultPlan, truth: Sequence[Json], out: FaultResult, halted
     failsafes = [r for r in truth if r.get("type") == "event" and r.get("event") in ("guided_timeout", "offboard_loss")
                  and out.start <= r["t"] <= halted_at]
     if failsafes:
-        return failsafes[0]["event"].replace("_", " ")
+        return str(failsafes[0]["event"]).replace("_", " ")
     if plan.kind == "mode":
         return f"autopilot in {plan.value}"
     return "daemon zero command"
@@ -1057,7 +1063,7 @@ def _fresh_allowance(kind: str, stale_after: float, config: HarnessConfig, recor
     sample is the next one sent, at most the largest gap between samples seen before
     the fault after the start.
     """
-    latency = _link_latency(config.link)
+    latency = link_delays(config.link)[0]
     if kind in ("freeze", "stuck", "cut"):
         return stale_after + latency + CLOCK_SLACK
     if kind == "nan":
@@ -1069,13 +1075,16 @@ def _fresh_allowance(kind: str, stale_after: float, config: HarnessConfig, recor
     return None
 
 
-def _link_latency(link: Sequence[str]) -> float:
-    """The configured one-way latency to the runtime plus four jitter sigmas (s)."""
-    values = {"--latency-ms": 0.0, "--jitter-ms": 0.0}
+def link_delays(link: Sequence[str]) -> tuple[float, float]:
+    """The configured one-way delays (latency plus four jitter sigmas, s): to the runtime, to the vehicle."""
+    delays = [0.0, 0.0]
     for option, value in itertools.pairwise(link):
-        if option in values:
-            values[option] = float(value.split(",")[0])
-    return (values["--latency-ms"] + 4.0 * values["--jitter-ms"]) / 1e3
+        if option in ("--latency-ms", "--jitter-ms"):
+            parts = [float(v) for v in value.split(",")]
+            weight = 1.0 if option == "--latency-ms" else 4.0
+            for k, part in enumerate(parts * 2 if len(parts) == 1 else parts):
+                delays[k] += weight * part / 1e3
+    return delays[0], delays[1]
 
 
 def stale_at_vehicle(arrivals: Sequence[Json], start: float, end: float, allowance: float) -> tuple[int, int]:
@@ -1114,23 +1123,26 @@ def stale_ticks(record: Any, stale_after: float) -> int:
     return count
 
 
-def _checks(out: FaultResult, plan: FaultPlan, result: RunResult, stale_after: float) -> None:
-    """The safety properties of one fault (FaultResult.checks), with the bound they apply."""
+def _checks(out: FaultResult, plan: FaultPlan, result: RunResult, stale_after: float, delays: tuple[float, float]) -> None:
+    """The safety properties of one fault (FaultResult.checks), with the bound they apply; `delays`
+    are the link's configured one-way delays (to the runtime, to the vehicle)."""
     out.checks["no_stale_commands"] = out.stale_commands == 0 and out.record_stale_ticks == 0
     record = result.record
     out.checks["record_ok"] = bool(record.get("readable")) and (plan.kind == "kill" or bool(record.get("complete")))
-    tick = 1.0 / 80.0
+    # Detection plus one tick plus the trips there and back, and slack for a loaded machine.
+    slack = 1.0 / 80.0 + delays[0] + delays[1] + SCHEDULING_SLACK
     if plan.kind in ("freeze", "stuck"):
-        out.stop_bound = stale_after + tick + SCHEDULING_SLACK
+        out.stop_bound = stale_after + slack
     elif plan.kind == "nan":
-        out.stop_bound = MAX_STREAM_GAP + tick + SCHEDULING_SLACK  # the next sample is the first NaN one
+        out.stop_bound = MAX_STREAM_GAP + slack  # the next sample is the first NaN one
     elif plan.kind == "cut":
         # Nothing reaches the vehicle during a cut: the daemon's zeros arrive when the link is back.
-        out.stop_bound = plan.duration + tick + SCHEDULING_SLACK
-        out.checks["daemon_reacted"] = out.daemon_reaction is not None and out.daemon_reaction <= stale_after + tick + SCHEDULING_SLACK
+        out.stop_bound = plan.duration + slack
+        out.checks["daemon_reacted"] = out.daemon_reaction is not None and out.daemon_reaction <= stale_after + slack
     elif plan.kind == "mode":
-        # The daemon learns the mode from the 1 Hz heartbeat; the autopilot has stopped the robot already.
-        out.stop_bound = 1.0 + tick + 0.1 + SCHEDULING_SLACK
+        # The daemon learns the mode from the 1 Hz heartbeat (0.1 s for its jitter); the autopilot
+        # has stopped the robot already.
+        out.stop_bound = 1.0 + 0.1 + slack
     if out.stop_bound is not None:
         out.checks["stop_latency"] = out.stop_latency is not None and out.stop_latency <= out.stop_bound
     if plan.kind == "loss" and out.daemon_reaction is not None:
@@ -1175,10 +1187,11 @@ class HarnessReport:
         return {"successes": k, "runs": n, "rate": k / n, "confidence": CONFIDENCE, "interval": [lower, upper]}
 
     def outcomes(self) -> Json:
-        """Per-subtask successes/trials/failures of the counted attempts, in `hlm.outcomes` format."""
+        """Per-subtask successes/trials/failures in `hlm.outcomes` format: the counted attempts of the
+        runs from sampled starts (the matrix's runs all start at the entry centre: no outcome data)."""
         counts: dict[str, Json] = {}
         order = {sid: k for k, sid in enumerate(self.bundle_info.get("path", []))}
-        for run in self.all_runs:
+        for run in self.runs:
             for attempt in run.attempts:
                 if not attempt["counted"]:
                     continue
@@ -1189,7 +1202,7 @@ class HarnessReport:
                 else:
                     entry["failures"][attempt["outcome"]] = entry["failures"].get(attempt["outcome"], 0) + 1
         c = self.config
-        source = f"vcrl sil {c.bundle} on {c.mission.name}, {len(self.all_runs)} runs, seed {c.seed}, noise {c.noise}"
+        source = f"vcrl sil {c.bundle} on {c.mission.name}, {len(self.runs)} runs, seed {c.seed}, noise {c.noise}"
         return {"source": source,
                 "subtasks": {sid: counts[sid] for sid in sorted(counts, key=lambda s: (order.get(s, len(order)), s))}}
 
@@ -1350,11 +1363,12 @@ def format_report(report: HarnessReport) -> str:
 
 
 def write_report(report: HarnessReport) -> Json:
-    """D/outcomes.json (for vcrl plan/train --outcomes) and D/sil.json (everything); returns the latter."""
-    tree = report.as_dict()
+    """D/outcomes.json (for vcrl plan/train --outcomes) and D/sil.json (everything, non-finite
+    numbers as null); returns the latter's tree."""
+    tree = cast(Json, _finite(report.as_dict()))
     directory = report.config.record_dir
     (directory / "outcomes.json").write_text(json.dumps(report.outcomes(), indent=2) + "\n", encoding="utf-8")
-    (directory / "sil.json").write_text(json.dumps(_finite(tree), indent=2) + "\n", encoding="utf-8")
+    (directory / "sil.json").write_text(json.dumps(tree, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return tree
 
 

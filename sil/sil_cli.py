@@ -75,14 +75,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def handle(args: argparse.Namespace) -> int:
-    from runtime.errors import VcrlError
     from sil import harness
-    from sil.errors import SilError
 
     config = _config(args)
     previous = harness.install_signal_handlers()
     try:
-        matrix = harness.matrix_cases(config.personality) if args.faults_matrix else ()
+        matrix = harness.matrix_cases() if args.faults_matrix else ()
         report = harness.run_harness(harness.matrix_config(config) if args.faults_matrix else config,
                                      matrix=matrix, progress=_progress)
         tree = harness.write_report(report)
@@ -91,8 +89,6 @@ def handle(args: argparse.Namespace) -> int:
     except harness.HarnessInterrupted as exc:
         print(f"vcrl sil: {exc} received: children stopped, records in {config.record_dir}", file=sys.stderr)
         return 128 + exc.signum
-    except VcrlError as exc:
-        raise SilError(str(exc)) from exc
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)

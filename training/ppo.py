@@ -77,6 +77,9 @@ class ModelCard:
     n_steps: int
     hyperparameters: dict[str, float | int]
     versions: dict[str, str]
+    model_sha256: str = ""
+    """sha256 of the model file the card describes, so a model changed or replaced after
+    its card is caught (export checks it); empty in cards written before it was recorded."""
 
 
 def subtask_hash(mission: Mission, subtask_id: str) -> str:
@@ -224,7 +227,7 @@ def train(
     tmp = model_path.with_name(model_path.stem + ".tmp.zip")
     model.save(tmp)
     os.replace(tmp, model_path)
-    card = _card(mission, subtask_id, model, seed, spent, hyperparameters)
+    card = _card(mission, subtask_id, model, seed, spent, hyperparameters, _sha256(model_path))
     _write_atomic(card_path(model_path), (json.dumps(asdict(card), indent=2) + "\n").encode())
     return card
 
@@ -236,6 +239,7 @@ def _card(
     seed: int,
     spent: float,
     hyperparameters: dict[str, float | int],
+    model_sha256: str,
 ) -> ModelCard:
     robot = mission.robot
     env = model.get_env()
@@ -262,7 +266,12 @@ def _card(
             "torch": torch.__version__,
             "numpy": np.__version__,
         },
+        model_sha256=model_sha256,
     )
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -126,7 +127,12 @@ def test_against_names_what_differs_from_the_run(bundle_copy: Path, run_copy: Pa
     tree["estimates"]["c1"] = {"successes": 18, "trials": 20, "p_hat": 0.9}
     tree["plan"]["guarantee"]["lower_bound"] = 0.6
     write_json(run_copy / "final.json", tree)
-    (run_copy / "subtasks" / "c0" / "model.zip").write_bytes((run_copy / "subtasks" / "c2" / "model.zip").read_bytes())
+    # c0 retrained since the export (here: c2's weights), its card updated as training does.
+    c0 = run_copy / "subtasks" / "c0"
+    (c0 / "model.zip").write_bytes((run_copy / "subtasks" / "c2" / "model.zip").read_bytes())
+    card = json.loads((c0 / "model.json").read_text())
+    card["model_sha256"] = hashlib.sha256((c0 / "model.zip").read_bytes()).hexdigest()
+    write_json(c0 / "model.json", card)
 
     report = verify_bundle(bundle_copy, against=run_copy)
     text = "\n".join(report.problems)
@@ -139,6 +145,14 @@ def test_against_names_what_differs_from_the_run(bundle_copy: Path, run_copy: Pa
     ):
         assert part in text, text
     assert "subtasks.c1.entry" not in text  # only what differs
+
+
+def test_a_model_replaced_behind_its_card_is_named(bundle_copy: Path, run_copy: Path) -> None:
+    c0 = run_copy / "subtasks" / "c0"
+    (c0 / "model.zip").write_bytes((run_copy / "subtasks" / "c2" / "model.zip").read_bytes())
+    report = verify_bundle(bundle_copy, against=run_copy)
+    assert not report.ok
+    assert any(f"{c0 / 'model.json'}: model_sha256: expected" in p for p in report.problems), report.problems
 
 
 def test_a_path_that_is_no_bundle_is_reported(tmp_path: Path) -> None:

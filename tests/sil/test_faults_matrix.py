@@ -55,8 +55,8 @@ def test_the_matrix_runs_every_fault_class_and_passes(matrix: SilCli) -> None:
     assert [r["case"] for r in report["matrix"]] == list(CASES)
     assert all(row["ok"] for row in report["faults"]), [row for row in report["faults"] if not row["ok"]]
     assert report["passed"] is True
-    # Attempts the faults cut are no trials; the two resumed missions' attempts are.
-    assert report["outcomes"]["subtasks"] == {"s0": {"successes": 2, "trials": 2, "failures": {}}}
+    # Matrix runs all start at the entry centre, not sampled: they are no outcome data.
+    assert report["outcomes"]["subtasks"] == {}
 
 
 @pytest.mark.parametrize("name", ["freeze", "stuck"])

@@ -20,7 +20,9 @@ import pytest
 
 from runtime.regions import PoseRegion
 from sil import harness
-from tests.sil.conftest import ROOT, child_pids, kill_sil_children, run_sil_cli
+from tests.sil.conftest import MISSION, ROOT, child_pids, kill_sil_children, run_sil_cli
+
+pytestmark = pytest.mark.timeout(120)
 
 # --- pure parts --------------------------------------------------------------------------------
 
@@ -129,6 +131,12 @@ def test_motion_computed_after_the_data_went_stale_is_told_from_commands_in_flig
     assert harness.stale_at_vehicle(before + in_flight + zero, start, 211.0, allowance) == (0, 1)
     assert harness.stale_at_vehicle(before + in_flight + stale + zero, start, 211.0, allowance) == (1, 1)
     assert harness.stale_at_vehicle(before + stale, start, 210.1, allowance) == (0, 0), "after the fault: not counted"
+
+
+def test_the_stop_bounds_allow_for_the_configured_link_delays() -> None:
+    assert harness.link_delays(()) == (0.0, 0.0)
+    to_runtime, to_vehicle = harness.link_delays(("--latency-ms", "20,5", "--jitter-ms", "2", "--loss", "0.1"))
+    assert to_runtime == pytest.approx(0.028) and to_vehicle == pytest.approx(0.013)
 
 
 def _record(stamps: list[int]) -> object:
@@ -280,3 +288,28 @@ def test_a_failing_policy_fails_the_job_and_its_outcomes_say_why(short_mission: 
     assert (run["state"], run["reason"], run["exit_code"]) == ("failed", "timeout", 1)
     assert report["outcomes"]["subtasks"] == {"s0": {"successes": 0, "trials": 1, "failures": {"timeout": 1}}}
     assert report["success"]["successes"] == 0 and report["passed"] is False
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_the_fixture_bundle_completes_the_warthog_detour_in_sil(fly, tmp_path: Path) -> None:
+    from tests.fixtures.bundles import DEFAULT_ROUTE, make_test_bundle
+
+    run = fly(make_test_bundle(tmp_path / "detour", MISSION), MISSION, seed=5)
+    assert run.success, (run.state, run.reason, run.transitions)
+    assert [a["subtask"] for a in run.attempts] == list(DEFAULT_ROUTE)
+    assert all(a["outcome"] == "success" and a["counted"] for a in run.attempts)
+    assert run.record["complete"], run.record["problems"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_fault_matrix_passes_against_the_px4_personality(short_bundles: dict[str, Path], short_mission: Path,
+                                                            tmp_path: Path) -> None:
+    done = run_sil_cli(str(short_bundles["one"]), "--mission", str(short_mission), "--personality", "px4",
+                       "--faults-matrix", "--json", "--record-dir", str(tmp_path / "runs"), timeout=280)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = {row["case"]: row for row in done.json()["faults"]}
+    assert all(row["ok"] for row in rows.values())
+    assert rows["kill"]["stopped_by"] == "offboard loss", "PX4's 1 s offboard-loss failsafe, not ArduPilot's 3 s hold"
+    assert rows["kill"]["halt_s"] < 4.0, "1 s to the failsafe, then the stop"

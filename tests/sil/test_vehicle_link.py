@@ -46,14 +46,22 @@ def _ready(link: MavlinkLink, profile: Profile) -> None:
     if profile is Profile.PX4:
         flowing = time.monotonic() + 0.6  # 1.2 s of vehicle time
         _until(link, lambda: time.monotonic() > flowing, 2.0)
-    link.request_mode()
     expected = profile.expected_mode
 
     def ready() -> bool:
         vehicle = link.vehicle()
         return vehicle is not None and vehicle.mode == expected and vehicle.armed
 
-    _until(link, ready, 3.0)
+    # Ask again every half second, as the daemon does: on a loaded machine the vehicle
+    # may still count the setpoint rate as too low for OFFBOARD on the first request.
+    deadline = time.monotonic() + 6.0
+    while not ready():
+        assert time.monotonic() < deadline, "timed out waiting for armed in the expected mode"
+        link.request_arm()
+        link.request_mode()
+        asked = time.monotonic()
+        while not ready() and time.monotonic() - asked < 0.5:
+            _tick(link, None)
 
 
 @pytest.mark.parametrize("profile", [Profile.ARDUPILOT, Profile.PX4])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -74,6 +75,7 @@ def test_saved_model_has_a_card_and_training_resumes_it(warthog: Mission, tmp_pa
     more = train(warthog, "c0", 1024, path, settings=SMALL)
     assert more.steps == 2048 and more.seed == 3
     assert more.train_seconds > first.train_seconds
+    assert more.model_sha256 == hashlib.sha256(path.read_bytes()).hexdigest() != first.model_sha256
     moved = _parameters(load_model(path)[0])
     assert any(not torch.equal(a, b) for a, b in zip(saved, moved, strict=True))
 

@@ -1,0 +1,169 @@
+"""SIL: the shipped bundle on warthog.yaml through `vcrl sil`, beside its low-fidelity estimates.
+
+The bundle is `bundles/warthog` when it exists, else the test fixture bundle (hand-made
+go-to-goal controllers on the south detour c0 c6 c7 c8 c9 c5; its manifest's p_hat of
+0.995 is a placeholder, not a low-fidelity estimate, so its "gap" says nothing about
+training). Each run: the pybullet vehicle (default estimator noise, ArduPilot
+personality) and the unmodified daemon as separate processes over UDP on 127.0.0.1,
+the start pose uniform over c0's entry region.
+
+Figures: the success rate over N runs (quick 2, full 20; goal >= 0.95) with its 95%
+Clopper-Pearson interval beside the manifest's predicted reach; per subtask the SIL
+success ratio beside the manifest's p_hat (the sim-to-sim gap); the vehicle's
+real-time margin (physics step cost against its 4.17 ms budget); latency from
+telemetry arriving at the daemon to the command arriving back at the vehicle; and the
+fault matrix: the stop latency per fault class (goal <= 100 ms for freeze, stuck,
+nan), with freeze and stuck (whose latency the stale limit sets) rerun at a 75 ms stale
+limit side by side with the daemon's default 100 ms (ratio reported). Quick runs the matrix's cases that end at
+the fault; full runs all eight.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+from pathlib import Path
+from typing import Any
+
+NAME = "sil"
+ROOT = Path(__file__).resolve().parent.parent
+MISSION = ROOT / "missions" / "warthog.yaml"
+SHIPPED = ROOT / "bundles" / "warthog"
+QUICK_CASES = ("freeze", "stuck", "nan", "cut", "loss", "kill")
+TIGHT_STALE_MS = 75.0
+STALE_LIMITED = ("freeze", "stuck")
+"""The faults whose stop latency the stale limit sets (NaN is caught at the first NaN sample)."""
+GOAL_SUCCESS = 0.95
+
+
+def _bundle(scratch: Path) -> tuple[Path, str]:
+    if (SHIPPED / "manifest.json").is_file():
+        return SHIPPED, "bundles/warthog"
+    from tests.fixtures.bundles import make_test_bundle
+
+    return make_test_bundle(scratch / "fixture", MISSION), "fixture (tests/fixtures/bundles.py, default route)"
+
+
+def _pooled(runs: list[Any], key: str) -> dict[str, float] | None:
+    """Median of the runs' p50 and the largest p99 of one latency series (ms)."""
+    series = [run.latency.get(key) for run in runs if run.latency and run.latency.get(key)]
+    if not series:
+        return None
+    return {"p50": statistics.median(s["p50"] for s in series), "p99_max": max(s["p99"] for s in series)}
+
+
+def _fault_figures(report: Any) -> dict[str, Any]:
+    out = {}
+    for row in report.fault_table():
+        out[row["case"]] = {
+            "stop_latency_ms": row["stop_latency_ms"],
+            "stop_bound_ms": row["stop_bound_ms"],
+            "meets_100ms_goal": row["meets_100ms_goal"],
+            "daemon_reaction_ms": row["daemon_reaction_ms"],
+            "halt_s": row["halt_s"],
+            "stopped_by": row["stopped_by"],
+            "stale_commands": row["stale_commands"] + row["record_stale_ticks"],
+            "record_ok": row["checks"].get("record_ok"),
+            "daemon_outcome": row["daemon_outcome"],
+            "ok": row["ok"],
+        }
+    return out
+
+
+def run(quick: bool) -> dict[str, Any]:
+    from sil import harness
+
+    n_runs = 2 if quick else 20
+    with tempfile.TemporaryDirectory(prefix="bench-sil-") as tmp:
+        scratch = Path(tmp)
+        bundle, bundle_name = _bundle(scratch)
+        config = harness.HarnessConfig(bundle=bundle, mission=MISSION, record_dir=scratch / "runs", runs=n_runs)
+        config.record_dir.mkdir()
+        report = harness.run_harness(config)
+
+        cases = harness.matrix_cases()
+        if quick:
+            cases = tuple(c for c in cases if c.name in QUICK_CASES)
+        matrix_dir = scratch / "matrix"
+        matrix_dir.mkdir()
+        matrix = harness.run_harness(harness.matrix_config(harness.HarnessConfig(
+            bundle=bundle, mission=MISSION, record_dir=matrix_dir)), matrix=cases)
+        tight_dir = scratch / "tight"
+        tight_dir.mkdir()
+        tight = harness.run_harness(harness.matrix_config(harness.HarnessConfig(
+            bundle=bundle, mission=MISSION, record_dir=tight_dir, stale_ms=TIGHT_STALE_MS)),
+            matrix=[c for c in harness.matrix_cases() if c.name in STALE_LIMITED])
+
+    rate = report.success_rate()
+    assert rate is not None
+    info = report.bundle_info
+    outcomes = report.outcomes()["subtasks"]
+    per_subtask = {}
+    for sid in info["path"]:
+        o = outcomes.get(sid, {"successes": 0, "trials": 0, "failures": {}})
+        p_sil = o["successes"] / o["trials"] if o["trials"] else None
+        per_subtask[sid] = {
+            "sil_successes": o["successes"],
+            "sil_trials": o["trials"],
+            "p_sil": p_sil,
+            "p_hat_lowfi": info["p_hat"][sid],
+            "lowfi_trials": info["trials"][sid],
+            "gap_lowfi_minus_sil": None if p_sil is None else info["p_hat"][sid] - p_sil,
+            "failures": o["failures"],
+        }
+    runs = report.runs
+    margins = [r.vehicle["timing"]["margin"] for r in runs if r.vehicle.get("timing", {}).get("margin") is not None]
+    default_rows = _fault_figures(matrix)
+    tight_rows = _fault_figures(tight)
+    side_by_side = {}
+    for kind in STALE_LIMITED:
+        default = default_rows.get(kind, {}).get("stop_latency_ms")
+        tighter = tight_rows.get(kind, {}).get("stop_latency_ms")
+        side_by_side[kind] = {
+            "stale_100ms": default,
+            f"stale_{TIGHT_STALE_MS:g}ms": tighter,
+            "ratio_tight_to_default": None if not default or tighter is None else tighter / default,
+        }
+    return {
+        "bundle": bundle_name,
+        "mission": "missions/warthog.yaml",
+        "noise": config.noise,
+        "success": {
+            "runs": rate["runs"],
+            "successes": rate["successes"],
+            "rate": rate["rate"],
+            "ci95": rate["interval"],
+            "goal": GOAL_SUCCESS,
+            "meets_goal": rate["rate"] >= GOAL_SUCCESS,
+            "predicted_reach_lowfi": info["predicted_reach"],
+            "gap_predicted_minus_sil": info["predicted_reach"] - rate["rate"],
+        },
+        "mission_time_s": {
+            "mean": statistics.fmean(r.mission_time for r in runs if r.mission_time is not None)
+            if any(r.mission_time is not None for r in runs) else None,
+        },
+        "per_subtask": per_subtask,
+        "vehicle_realtime": {
+            "margin_mean": statistics.fmean(margins) if margins else None,
+            "margin_min": min(margins) if margins else None,
+            "step_budget_ms": runs[0].vehicle["timing"]["budget_ms"] if runs else None,
+            "step_p99_ms_max": max((r.vehicle["timing"].get("work_p99_ms") or 0.0) for r in runs) if runs else None,
+            "overruns": sum(r.vehicle["timing"]["overruns"] for r in runs),
+            "slips": sum(r.vehicle["timing"]["slips"] for r in runs),
+            "steps": sum(r.vehicle["timing"]["steps"] for r in runs),
+        },
+        "latency_ms": {
+            "telemetry_age_at_command": _pooled(runs, "telemetry_age_ms"),
+            "command_transit_to_vehicle": _pooled(runs, "command_transit_ms"),
+            "end_to_end": _pooled(runs, "end_to_end_ms"),
+        },
+        "daemon_ticks": {
+            "late": sum(r.ticks["loop"]["late"] for r in runs if r.ticks.get("loop")),
+            "missed": sum(r.ticks["loop"]["missed"] for r in runs if r.ticks.get("loop")),
+            "ticks": sum(r.ticks["loop"]["ticks"] for r in runs if r.ticks.get("loop")),
+            "records_complete": sum(bool(r.record.get("complete")) for r in runs),
+        },
+        "faults": default_rows,
+        "faults_pass": matrix.passed(),
+        "stop_latency_by_stale_limit": side_by_side,
+    }
