@@ -27,7 +27,6 @@ resumed run trains exactly what an uninterrupted one would and ends with the sam
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import math
 import queue
@@ -39,7 +38,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from runtime.spec import Mission
-from training.errors import TrainingError
+from training.errors import NoReliablePlan, TrainingError
 from training.rundir import (
     EstimateRecord,
     Job,
@@ -53,12 +52,6 @@ from training.rundir import (
 )
 
 OUTCOME_MODES = ("combine", "override")
-
-
-class NoReliablePlan(TrainingError):
-    """The loop ran out of options: no meta-policy can reach the task's threshold."""
-
-    exit_code = 1
 
 
 def derive_seed(seed: int, *parts: object) -> int:
@@ -241,12 +234,9 @@ def run_train_task(task: TrainTask) -> TrainOutcome:
     from training.ppo import train
 
     mission = load_checked_mission(task.mission_path)
-    options: dict[str, Any] = {}
-    # Progress needs `train` to take an SB3 callback; without it the job runs without a bar.
-    if task.progress is not None and "callback" in inspect.signature(train).parameters:
-        options["callback"] = _progress_callback(task)
+    callback = _progress_callback(task) if task.progress is not None else None
     started = time.perf_counter()
-    card = train(mission, task.subtask, task.steps, task.model_path, task.seed, **options)
+    card = train(mission, task.subtask, task.steps, task.model_path, task.seed, callback=callback)
     return TrainOutcome(card.steps, round(time.perf_counter() - started, 3))
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import stable_baselines3
 import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 
 from runtime.observation import OBS_VERSION
 from runtime.spec import Mission, load_mission
@@ -189,8 +190,11 @@ def train(
     model_path: str | Path,
     seed: int = 0,
     settings: PpoSettings | None = None,
+    callback: BaseCallback | None = None,
 ) -> ModelCard:
     """Train the subtask's model at `model_path` (`.zip`) for `steps` more env steps.
+
+    `callback` (an SB3 callback) sees the learning as it goes, e.g. for a progress bar.
 
     Starts a new model when none is there, otherwise resumes the saved one (same
     subtask definition required). PPO trains in whole rollouts, so the step count
@@ -221,7 +225,7 @@ def train(
         spent = 0.0
         hyperparameters = dict(settings.hyperparameters)
     started = time.perf_counter()
-    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    model.learn(total_timesteps=steps, reset_num_timesteps=False, callback=callback)
     spent += time.perf_counter() - started
     model_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = model_path.with_name(model_path.stem + ".tmp.zip")

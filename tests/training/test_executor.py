@@ -51,3 +51,39 @@ def test_default_pool_honours_the_available_cores() -> None:
     assert isinstance(make_executor("serial"), SerialExecutor)
     with pytest.raises(TrainingError, match="executor: expected one of local, serial, got 'cluster'"):
         make_executor("cluster")
+
+
+PARENT = """
+import os, sys, time
+from training.executor import local_executor
+pool = local_executor(workers=1)
+print(pool.submit(os.getpid).result(), flush=True)
+time.sleep(60)
+"""
+
+
+def test_workers_die_with_a_killed_parent() -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    parent = subprocess.Popen([sys.executable, "-c", PARENT], stdout=subprocess.PIPE, text=True)
+    try:
+        assert parent.stdout is not None
+        worker = int(parent.stdout.readline())
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                os.kill(worker, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.05)
+        os.kill(worker, signal.SIGKILL)
+        raise AssertionError(f"worker {worker} outlived its SIGKILLed parent")
+    finally:
+        if parent.poll() is None:
+            parent.kill()

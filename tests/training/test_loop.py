@@ -20,8 +20,8 @@ from hlm.model import hlm_from_dict
 from hlm.outcomes import Outcome, OutcomeData, outcomes_to_dict
 from hlm.planner import make_plan, plan_to_json
 from runtime.spec import load_mission
-from training.errors import TrainingError
-from training.loop import Budgets, NoReliablePlan, TrainConfig, derive_seed, run_training
+from training.errors import NoReliablePlan, TrainingError
+from training.loop import Budgets, TrainConfig, derive_seed, run_training
 from training.reuse import find_reusable
 from training.rundir import RunDir
 
