@@ -10,7 +10,7 @@ import os
 import platform
 import sys
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from types import ModuleType
 
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.results.mkdir(parents=True, exist_ok=True)
     for name in args.names or list(registry):
-        started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        started = datetime.now(UTC).isoformat(timespec="seconds")
         t0 = time.perf_counter()
         figures = registry[name].run(quick=args.quick)
         result = {

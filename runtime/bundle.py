@@ -85,7 +85,7 @@ def file_sha256(path: str | Path) -> str:
 
 def utc_now() -> str:
     """The current time as the manifest's `created_utc` string (ISO 8601, seconds, `Z`)."""
-    return dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 # --- reading JSON with errors that name the file and the field -------------------------------
