@@ -78,7 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--frame-offset",
         metavar="X,Y,YAW",
         help="site origin in the autopilot's local frame: east m, north m, rotation rad of site +x from east "
-        "(default: the bundle's geodetic anchor via GPS_GLOBAL_ORIGIN, else identity)",
+        "(default: the bundle's geodetic anchor via GPS_GLOBAL_ORIGIN, else identity); "
+        "write --frame-offset=X,Y,YAW when X is negative",
     )
     parser.add_argument("--signing-key", type=Path, metavar="FILE", help="MAVLink 2 signing secret (32 bytes, or 64 hex digits); unsigned input is then rejected")
     parser.add_argument("--arm", action="store_true", help="ask the autopilot to arm before the mission starts")

@@ -475,7 +475,7 @@ class FaultResult:
         """Stop latency <= 100 ms, for the telemetry faults (None for the others)."""
         if self.plan.kind not in TELEMETRY_FAULTS or self.stop_latency is None:
             return None
-        return self.stop_latency <= STOP_GOAL
+        return self.stop_latency <= STOP_GOAL + 1e-9  # whole physics steps: 24 of 1/240 s is the goal itself
 
     def as_dict(self) -> Json:
         return {
