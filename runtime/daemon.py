@@ -33,6 +33,7 @@ from typing import IO, Any
 from runtime.bundle import Bundle, load_bundle
 from runtime.errors import EXIT_FAULT, EXIT_JOB_FAILED, EXIT_OK, ConfigError
 from runtime.frames import IDENTITY, FrameTransform
+from runtime.jsonsafe import json_safe
 from runtime.link import LinkConfig, MavlinkLink, Profile, SiteAnchor, load_signing_key
 from runtime.loop import ControlTick, FixedRateLoop, TickRecorder, TickTimings, realtime, timed_policies
 from runtime.mission import Event, Mission, MissionConfig, MissionState, SiteCheck, TickOutput
@@ -353,7 +354,7 @@ class Daemon:
             self._write_json(record)
 
     def _write_json(self, record: dict[str, object]) -> None:
-        self.log.write(json.dumps(_finite(record), default=str, allow_nan=False) + "\n")
+        self.log.write(json.dumps(json_safe(record), default=str, allow_nan=False) + "\n")
 
     def summary(self, now: float) -> dict[str, object]:
         control = self.control
@@ -391,17 +392,6 @@ class Daemon:
             )
         else:
             self._write_json(summary)
-
-
-def _finite(value: object) -> object:
-    """The same JSON tree with NaN and infinities as null (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {key: _finite(item) for key, item in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(item) for item in value]
-    return value
 
 
 def _event_line(event: Event) -> str:

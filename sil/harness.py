@@ -60,6 +60,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any, cast
 
+from runtime.jsonsafe import json_safe
 from sil.errors import SilError
 from sil.faults import KINDS, ZERO_SPEED, make_fault
 
@@ -1365,21 +1366,11 @@ def format_report(report: HarnessReport) -> str:
 def write_report(report: HarnessReport) -> Json:
     """D/outcomes.json (for vcrl plan/train --outcomes) and D/sil.json (everything, non-finite
     numbers as null); returns the latter's tree."""
-    tree = cast(Json, _finite(report.as_dict()))
+    tree = cast(Json, json_safe(report.as_dict()))
     directory = report.config.record_dir
     (directory / "outcomes.json").write_text(json.dumps(report.outcomes(), indent=2) + "\n", encoding="utf-8")
     (directory / "sil.json").write_text(json.dumps(tree, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return tree
-
-
-def _finite(value: object) -> object:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 def plot_report(report: HarnessReport, out: Path) -> Path:

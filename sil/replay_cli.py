@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from runtime.jsonsafe import json_safe
+
 EXIT_OK = 0
 EXIT_NOT_REPRODUCED = 1
 EXIT_BAD_INPUT = 2
@@ -128,22 +130,11 @@ def _replay(args: argparse.Namespace) -> int:
         if written.dropped or written.error:
             _warn([f"{written.path}: the output record dropped {written.dropped} message(s); {written.error or ''}"])
     if args.json:
-        print(json.dumps(_finite(summary), indent=2, allow_nan=False, default=str))
+        print(json.dumps(json_safe(summary), indent=2, allow_nan=False, default=str))
     else:
         print(_replay_text(summary))
     determinism = result.determinism
     return EXIT_NOT_REPRODUCED if determinism is not None and not determinism.reproduced else EXIT_OK
-
-
-def _finite(value: object) -> object:
-    """The same JSON tree with NaN and infinities as null (JSON has neither)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {key: _finite(item) for key, item in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(item) for item in value]
-    return value
 
 
 def _replay_text(summary: dict[str, Any]) -> str:

@@ -15,25 +15,14 @@ Non-finite numbers are written as null, so every line is strict JSON.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import IO, Any
 
+from runtime.jsonsafe import json_safe
 from sil.errors import SilError
 
 FLUSH_EVERY = 50
 """Lines between flushes: a SIGKILLed vehicle loses at most this many."""
-
-
-def finite(value: Any) -> Any:
-    """`value` with every non-finite float replaced by None (recursively)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [finite(v) for v in value]
-    return value
 
 
 class TruthLog:
@@ -44,7 +33,7 @@ class TruthLog:
         self._pending = 0
 
     def write(self, record_type: str, /, **fields: Any) -> None:
-        self._file.write(json.dumps(finite({"type": record_type, **fields}), allow_nan=False) + "\n")
+        self._file.write(json.dumps(json_safe({"type": record_type, **fields}), allow_nan=False) + "\n")
         self._pending += 1
         # Events are rare and what a harness polls for: out at once; states and commands in batches.
         if record_type == "event" or self._pending >= FLUSH_EVERY:

@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from runtime.jsonsafe import json_safe
 from runtime.spec import Mission, Pose
 from sil.autopilot import PERSONALITIES, Autopilot, MotionCommand, geodesy_for
 from sil.drive import DriveLimits, SkidSteerDrive
@@ -43,7 +44,7 @@ from sil.errors import SilError
 from sil.estimator import Estimate, Estimator, NoiseSpec
 from sil.faults import FaultBoard, FaultRecord, FaultSpec, make_fault
 from sil.netem import DelayLine, Impairment
-from sil.truth import TruthLog, finite
+from sil.truth import TruthLog
 from sil.world import PHYSICS_HZ, TrueState, World
 
 MAX_LAG = 0.25
@@ -455,7 +456,7 @@ class Vehicle:
             reply = {"ok": False, "error": " ".join(str(exc).split())}
         assert self._control is not None
         with contextlib.suppress(OSError):  # the asker is gone; nothing to tell
-            self._control.sendto(json.dumps(finite(reply)).encode(), address)
+            self._control.sendto(json.dumps(json_safe(reply)).encode(), address)
 
     def _control_reply(self, request: dict[str, Any], t: float) -> dict[str, Any]:
         op = request.get("op")

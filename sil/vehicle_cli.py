@@ -231,9 +231,9 @@ def run_vehicle(args: argparse.Namespace) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
     summary["signal"] = stop["signal"]
-    from sil.truth import finite
+    from runtime.jsonsafe import json_safe
 
-    print(json.dumps(finite({"stopped": True, "summary": summary})), flush=True)
+    print(json.dumps(json_safe({"stopped": True, "summary": summary})), flush=True)
     print(
         f"sil-vehicle: stopped at t={summary['t']:.2f} s; real-time margin "
         f"{(summary['timing'].get('margin') or 0.0):.0%}, {summary['timing']['overruns']} overruns",
