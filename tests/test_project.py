@@ -47,3 +47,19 @@ def test_torch_is_pinned() -> None:
     base = " ".join(pyproject["project"]["dependencies"])
     for heavy in ("torch", "stable-baselines3", "gymnasium", "pybullet", "cvxpy", "rosbags", "matplotlib"):
         assert heavy not in base, f"the robot install must not depend on {heavy}"
+
+
+def test_the_documented_abstract_hlm_example_plans() -> None:
+    """README's `vcrl plan docs/examples/paper-table1.json --json`: the paper's Table I estimates flag c4."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "plan", "docs/examples/paper-table1.json", "--json"],
+        cwd=ROOT, capture_output=True, text=True, check=True,
+    )
+    plan = json.loads(out.stdout)
+    assert plan["feasible"] and plan["path"] == ["c0", "c1", "c2", "c3", "c4", "c5"]
+    assert plan["next_to_train"] == "c4"
+    assert plan["predicted_reach"] >= 0.95 - 1e-9
