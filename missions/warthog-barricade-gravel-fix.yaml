@@ -16,15 +16,15 @@ site:
   barricades:
     - {name: barricade, rect: {xmin: -6.5, xmax: -5.5, ymin: 6.0, ymax: 22.0}, height: 1.2}
   # Ground the low-fidelity simulator does not model; only the SIL vehicle uses it.
-  # The loose gravel of warthog-barricade-gravel.yaml, unchanged: where c8 (south ->
-  # south-east) had to turn to heading 0.8, covering the
-  # whole of c8's exit disk (x 11..13, y -11..-9) and the 5 m before it. What stops a
-  # skid-steer turn on gravel is the ground's resistance to the wheels scrubbing
-  # sideways; in the SIL's Coulomb contact model that is the coefficient, and at 5.0
-  # the Husky's 50 N m wheel motors can no longer scrub the wheels round: yaw rate 0
-  # for any commanded turn, while driving straight keeps 1.93 of 2 m/s. A low coefficient
-  # does the opposite in this model: at 0.03..0.5 the turn gets easier and c8 succeeds
-  # (measurements in docs/case-study-sim-to-real.md).
+  # The loose gravel of warthog-barricade-gravel.yaml, unchanged: where the original c8
+  # (south -> south-east) had to turn to heading 0.8, over the whole of c8's exit disk
+  # (x 11..13, y -11..-9) and the 5 m before it. On gravel a
+  # skid-steer robot struggles to turn because the ground resists the wheels' sideways
+  # scrub; the SIL's Coulomb contact has one coefficient for that, and at 5.0 the
+  # Husky's 50 N m wheel motors cannot scrub the wheels round any more: a commanded
+  # turn gives yaw rate 0, straight driving still reaches 1.93 of 2 m/s. A low
+  # coefficient is no stand-in here: at 0.03..0.5 c8 still succeeds (measurements in
+  # docs/case-study-sim-to-real.md).
   ground_patches:
     - {name: loose-gravel, rect: {xmin: 6.0, xmax: 14.0, ymin: -13.0, ymax: -8.5}, friction: 5.0}
 
