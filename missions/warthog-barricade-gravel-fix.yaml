@@ -3,7 +3,7 @@
 # entry and exit headings redefined so that c8 needs almost no turn on the gravel. The
 # waypoints `south` (c7's exit, c8's entry) and `south-east` (c8's exit, c9's entry) are
 # the only change, so c7, c8 and c9 are retrained and every other policy is reused
-# (docs/case-study-sim-to-real.md).
+# (docs/case-study.md, section 3).
 schema: vcrl.mission/1
 name: warthog-barricade-gravel-fix
 
@@ -24,7 +24,7 @@ site:
   # Husky's 50 N m wheel motors cannot scrub the wheels round any more: a commanded
   # turn gives yaw rate 0, straight driving still reaches 1.93 of 2 m/s. A low
   # coefficient is no stand-in here: at 0.03..0.5 c8 still succeeds (measurements in
-  # docs/case-study-sim-to-real.md).
+  # docs/case-study.md, section 3).
   ground_patches:
     - {name: loose-gravel, rect: {xmin: 6.0, xmax: 14.0, ymin: -13.0, ymax: -8.5}, friction: 5.0}
 

@@ -2,7 +2,7 @@
 # mission (missions/warthog-barricade.yaml, the plan goes south: c0 c6 c7 c8 c9 c5)
 # plus ground at c8's turn that only the SIL vehicle models. Everything the low-fidelity
 # simulator and the policies see is identical to warthog-barricade.yaml, so its policies
-# are reused unchanged (docs/case-study-sim-to-real.md).
+# are reused unchanged (docs/case-study.md, section 3).
 schema: vcrl.mission/1
 name: warthog-barricade-gravel
 
@@ -22,7 +22,7 @@ site:
   # Husky's 50 N m wheel motors cannot scrub the wheels round any more: a commanded
   # turn gives yaw rate 0, straight driving still reaches 1.93 of 2 m/s. A low
   # coefficient is no stand-in here: at 0.03..0.5 c8 still succeeds (measurements in
-  # docs/case-study-sim-to-real.md).
+  # docs/case-study.md, section 3).
   ground_patches:
     - {name: loose-gravel, rect: {xmin: 6.0, xmax: 14.0, ymin: -13.0, ymax: -8.5}, friction: 5.0}
 
