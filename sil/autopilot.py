@@ -287,8 +287,19 @@ class Autopilot:
     def handle_set_attitude_target(self, msg: Message, now: float) -> MotionCommand:
         raise NotImplementedError
 
+    arm_refusal: ClassVar[tuple[str, int]]
+    """The autopilot's STATUSTEXT and COMMAND_ACK result when arming before the EKF has a position."""
+
     def handle_arm(self, arm: bool, force: bool, now: float) -> int:
-        raise NotImplementedError
+        if not arm:
+            self.set_armed(False, now, "command")
+            return RESULT_ACCEPTED
+        if not self.ekf_ready and not force:
+            text, result = self.arm_refusal
+            self.statustext(MAV.MAV_SEVERITY_CRITICAL, text, now)
+            return result
+        self.set_armed(True, now, "command")
+        return RESULT_ACCEPTED
 
     def handle_message_interval(self, msg_id: int, interval_us: float) -> int:
         raise NotImplementedError
@@ -639,6 +650,7 @@ class ArduPilotRover(Autopilot):
     loop_hz = 50.0
     boot_mode = "MANUAL"
     modes = ROVER_MODES
+    arm_refusal = ("PreArm: AHRS: waiting for home", RESULT_FAILED)
     default_intervals: ClassVar[Mapping[int, float]] = {
         MAV.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
         MAV.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
@@ -684,16 +696,6 @@ class ArduPilotRover(Autopilot):
             self.statustext(MAV.MAV_SEVERITY_WARNING, f"Mode change to {name} failed: requires position", now)
             return RESULT_FAILED
         self.set_mode(name, now, "command")
-        return RESULT_ACCEPTED
-
-    def handle_arm(self, arm: bool, force: bool, now: float) -> int:
-        if not arm:
-            self.set_armed(False, now, "command")
-            return RESULT_ACCEPTED
-        if not self.ekf_ready and not force:
-            self.statustext(MAV.MAV_SEVERITY_CRITICAL, "PreArm: AHRS: waiting for home", now)
-            return RESULT_FAILED
-        self.set_armed(True, now, "command")
         return RESULT_ACCEPTED
 
     def handle_message_interval(self, msg_id: int, interval_us: float) -> int:
@@ -856,6 +858,7 @@ class Px4Rover(Autopilot):
     loop_hz = None
     boot_mode = "MANUAL"
     modes = PX4_MODES
+    arm_refusal = ("Arming denied: no valid position estimate", RESULT_TEMPORARILY_REJECTED)
     set_mode_ack_id = MAV.MAV_CMD_DO_SET_MODE
     default_intervals: ClassVar[Mapping[int, float]] = {
         MAV.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -929,16 +932,6 @@ class Px4Rover(Autopilot):
             )
             return RESULT_TEMPORARILY_REJECTED
         self.set_mode(name, now, "command")
-        return RESULT_ACCEPTED
-
-    def handle_arm(self, arm: bool, force: bool, now: float) -> int:
-        if not arm:
-            self.set_armed(False, now, "command")
-            return RESULT_ACCEPTED
-        if not self.ekf_ready and not force:
-            self.statustext(MAV.MAV_SEVERITY_CRITICAL, "Arming denied: no valid position estimate", now)
-            return RESULT_TEMPORARILY_REJECTED
-        self.set_armed(True, now, "command")
         return RESULT_ACCEPTED
 
     def handle_message_interval(self, msg_id: int, interval_us: float) -> int:
