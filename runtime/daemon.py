@@ -36,6 +36,7 @@ from vcrl.core.frames import IDENTITY, FrameTransform
 from vcrl.core.jsonio import json_safe
 from vcrl.runtime.audit import audit, wanted
 from vcrl.runtime.bundle import Bundle, load_bundle
+from vcrl.runtime.guardian import Guardian, GuardianConfig
 from vcrl.runtime.link import LinkConfig, MavlinkLink, Profile, SiteAnchor, StartPose, load_signing_key
 from vcrl.runtime.loop import (
     ControlTick,
@@ -133,7 +134,11 @@ class DaemonConfig:
     fix_params: bool = False
     """Set the failsafe parameters the audit asks for (and record it) instead of refusing."""
     audit_limit: float = 1.5
-    """Longest a dead companion may leave the robot driving (s)."""
+    """Longest the daemon's death may leave the robot driving (s)."""
+    firmware_limit: float = 3.5
+    """Longest the companion's death may leave the robot out of the autopilot's own stop mode (s)."""
+    guardian: bool = True
+    """Start the dead-man guardian (runtime.guardian), which stops the robot when the daemon dies."""
     realtime_priority: int = 10
     """SCHED_FIFO priority of the loop thread (0: normal scheduling)."""
     clock: ClockSource = ClockSource.MONOTONIC
@@ -282,6 +287,7 @@ class Daemon:
         self._record_failure_told = False
         self._audit = _AuditState(done=not config.audit)
         self.notifier = Notifier()
+        self.guardian: Guardian | None = None
         self._last_diagnosis = -math.inf
         self.log = LogWriter(self.out)
 
@@ -298,6 +304,15 @@ class Daemon:
                 self.recorder = FlightRecorder(self.config.record).open()
                 recorder = self.recorder
             self.link.open()
+            if self.config.guardian:
+                self.guardian = Guardian(GuardianConfig(
+                    url=self.config.connect, profile=self.config.profile.value, system_id=self.config.system_id,
+                    autopilot_component=self.link.config.autopilot_component,
+                    expected_mode=self.config.profile.expected_mode, signing_key=self.link.config.signing_key,
+                    link_id=0 if self.link.signing is None else self.link.signing.link_id,
+                    signing_store=self.link.config.signing_store,
+                ))
+                self.guardian.start()
         except BaseException:
             self.close()
             raise
@@ -340,6 +355,8 @@ class Daemon:
             self.link.poll()
             now = self.clock.now()
             self.link.service(now)
+            if self.guardian is not None:
+                self.guardian.update(self.link, now)
             self.notifier.watchdog(now)  # from the loop itself: a stalled loop stops the pings
             self._check_record(now)
             self._audit_step(now)
@@ -349,6 +366,8 @@ class Daemon:
                 raise ConfigError(self.link.identity_error)  # run() stops the robot and closes the record
             elif self.link.conflict is not None and not self.mission.state.terminal:
                 out = control.fault(now, "vehicle_conflict", self.link.conflict, tick)
+            elif self.guardian is not None and self.guardian.error is not None and not self.mission.state.terminal:
+                out = control.fault(now, "guardian_lost", self.guardian.error, tick)
             else:
                 out = control(now, tick)
             self._requests(now, out)
@@ -400,7 +419,8 @@ class Daemon:
             self._finish_audit(now, f"unaudited: the autopilot answered none of {', '.join(names)}")
             return
         result = audit(self.config.profile, {n: params[n] for n in names if n in params}, self.config.system_id,
-                       self.config.audit_limit)
+                       self.config.audit_limit, firmware_limit=self.config.firmware_limit,
+                       guardian=self.guardian is not None, heartbeat_period=self.link.config.heartbeat_period)
         if result.ok:
             self._finish_audit(now, result.describe())
         elif self.config.fix_params and not state.fixed:
@@ -460,6 +480,9 @@ class Daemon:
             with contextlib.suppress(OSError):
                 self.link.stop(self.clock.now())
             self._connected = False
+        if self.guardian is not None:
+            self.guardian.close()  # after our own stop: the guardian leaves without a word
+            self.guardian = None
         for signum, handler in self._previous_handlers.items():
             signal.signal(signum, handler)
         self._previous_handlers.clear()

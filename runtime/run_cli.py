@@ -137,12 +137,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-audit", action="store_true",
         help="skip the pre-flight audit of the autopilot's failsafe parameters (by default the daemon refuses "
-        "to start when a dead companion would leave the robot driving longer than --audit-limit)",
+        "to start when its death would leave the robot driving longer than --audit-limit, or the companion's "
+        "death would leave it out of the autopilot's own stop mode longer than --firmware-limit)",
     )
     parser.add_argument("--fix-params", action="store_true",
                         help="set the failsafe parameters the audit asks for (recorded) instead of refusing")
     parser.add_argument("--audit-limit", type=float, default=1.5, metavar="S",
-                        help="longest a dead companion may leave the robot driving (default: 1.5)")
+                        help="longest the daemon's death may leave the robot driving (default: 1.5)")
+    parser.add_argument("--firmware-limit", type=float, default=3.5, metavar="S",
+                        help="longest the companion computer's death (power cut) may leave the robot before the "
+                        "autopilot's own failsafe stops it (default: 3.5)")
+    parser.add_argument("--no-guardian", action="store_true",
+                        help="do not start the dead-man guardian that stops the robot when the daemon dies (the "
+                        "autopilot's failsafe is then the only stop, and the audit judges it against --audit-limit)")
     parser.add_argument("--json-log", action="store_true", help="JSON log lines even on a terminal")
 
 
@@ -173,7 +180,8 @@ def handle(args: argparse.Namespace) -> int:
 
     frame_offset = None if args.frame_offset is None else parse_frame_offset(args.frame_offset)
     for option, value in (("--stale-ms", args.stale_ms), ("--heartbeat-timeout", args.heartbeat_timeout),
-                          ("--max-wait", args.max_wait), ("--audit-limit", args.audit_limit)):
+                          ("--max-wait", args.max_wait), ("--audit-limit", args.audit_limit),
+                          ("--firmware-limit", args.firmware_limit)):
         if not (math.isfinite(value) and value > 0.0):
             msg = f"{option}: expected a finite number > 0, got {value:g}"
             raise ConfigError(msg)
@@ -204,6 +212,8 @@ def handle(args: argparse.Namespace) -> int:
         audit=not args.no_audit,
         fix_params=args.fix_params,
         audit_limit=args.audit_limit,
+        firmware_limit=args.firmware_limit,
+        guardian=not args.no_guardian,
         realtime_priority=args.rt_priority,
         clock=ClockSource(args.clock),
     )

@@ -239,6 +239,8 @@ class Autopilot:
     default_intervals: ClassVar[Mapping[int, float]]
     """Stream intervals (s) at boot, by message id."""
     default_params: ClassVar[Mapping[str, float]]
+    optional_params: ClassVar[frozenset[str]] = frozenset()
+    """Parameters only some firmware versions have: absent unless given (`--param`)."""
 
     def __init__(
         self,
@@ -260,8 +262,9 @@ class Autopilot:
         self.mav.robust_parsing = True
         self.params: dict[str, float] = dict(self.default_params)
         for key, value in (params or {}).items():
-            if key not in self.params:
-                msg = f"--param: {key}: expected one of {', '.join(sorted(self.params))}, got an unknown name"
+            if key not in self.params and key not in self.optional_params:
+                names = sorted(set(self.params) | self.optional_params)
+                msg = f"--param: {key}: expected one of {', '.join(names)}, got an unknown name"
                 raise SilError(msg)
             self.params[key] = float(value)
         self.mode = self.boot_mode
@@ -665,8 +668,9 @@ _BODY_FRAMES = (MAV.MAV_FRAME_BODY_NED, MAV.MAV_FRAME_BODY_OFFSET_NED)
 GUIDED_TIMEOUT = 3.0
 """ArduPilot Rover's guided target timeout (s, hard-coded in mode_guided.cpp)."""
 GCS_LOSS_DETECT = 2.0
-"""Rover 4.x's gcs_failsafe_check: the GCS counts as lost after this long without its heartbeat
-(s, hard-coded; FS_GCS_TIMEOUT of newer firmware replaces it); the failsafe then waits FS_TIMEOUT."""
+"""Rover 4.0-4.4's gcs_failsafe_check: the GCS counts as lost once its last heartbeat is older than
+this (s, hard-coded, `>`); newer firmware's FS_GCS_TIMEOUT replaces it (`>=`). The failsafe then
+waits FS_TIMEOUT."""
 GCS_CHECK_PERIOD = 0.1
 """gcs_failsafe_check runs at 10 Hz in Rover's scheduler."""
 FS_OPTION_ACTIVE_IN_HOLD = 1
@@ -706,7 +710,9 @@ class ArduPilotRover(Autopilot):
     current Rover; ATC_DECEL_MAX (0 = same as accel in ArduPilot) is set to the 1.1 m/s^2
     stop observed on Rover SITL. The failsafe parameters are Rover 4.x's defaults: GCS
     failsafe off, action Hold (0 none, 1 RTL, 2 Hold, 3/4 SmartRTL, 5 disarm), FS_TIMEOUT
-    1.5 s, GCS system id 255; no FS_GCS_TIMEOUT (newer firmware only)."""
+    1.5 s, GCS system id 255; no FS_GCS_TIMEOUT unless given with `--param` (then the personality
+    is the newer firmware, whose default is 5 s)."""
+    optional_params = frozenset({"FS_GCS_TIMEOUT"})
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -861,7 +867,9 @@ class ArduPilotRover(Autopilot):
         if now >= self._gcs_check_due:
             self._gcs_check_due = now + GCS_CHECK_PERIOD
             if self.params["FS_GCS_ENABLE"] != 0.0 and self._gcs_seen is not None:
-                self._gcs_failsafe(now - self._gcs_seen > GCS_LOSS_DETECT, now)
+                age = now - self._gcs_seen
+                timeout = self.params.get("FS_GCS_TIMEOUT")
+                self._gcs_failsafe(age > GCS_LOSS_DETECT if timeout is None else age >= timeout - 1e-9, now)
 
     def _gcs_failsafe(self, lost: bool, now: float) -> None:
         """Rover's failsafe_trigger for the GCS event: act once the loss has lasted FS_TIMEOUT."""

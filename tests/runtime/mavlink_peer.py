@@ -10,7 +10,10 @@ freeze telemetry, repeat the last sample (`stuck`, time stamp and all, as a hung
 estimator behind a live link), send NaN, go silent, change mode, disarm; attacks: any yaw value
 (`yaw_value`, e.g. inf) and raw frames routed to the companion (`inject`). With
 `params` (e.g. `ARDUPILOT_DEFAULTS`) it answers parameter reads and sets and runs
-ArduPilot's GCS failsafe on the companion's heartbeat.
+ArduPilot Rover's GCS failsafe on the companion's heartbeat as the firmware does: a 10 Hz
+check finds the GCS lost once its last heartbeat is older than 2 s (Rover 4.x, `>`) or
+FS_GCS_TIMEOUT when the parameters have it (`>=`), and acts once the loss has lasted
+more than FS_TIMEOUT, unless already in HOLD.
 
 The vehicle is a unicycle in the autopilot's local NED frame (speed and yaw rate
 follow the command at once). `step()` runs one iteration; `start()` runs it on a
@@ -54,6 +57,10 @@ GUIDED = 15
 MANUAL = 0
 HOLD = 4
 COMMAND_HOLD = 3.0  # ArduPilot's guided timeout
+GCS_LOSS = 2.0
+"""Rover 4.x: the GCS is lost when its last heartbeat is older than this (s, hard-coded)."""
+GCS_CHECK_PERIOD = 0.1
+"""Rover's gcs_failsafe_check runs at 10 Hz."""
 ARDUPILOT_DEFAULTS = {"FS_GCS_ENABLE": 0.0, "FS_ACTION": 2.0, "FS_TIMEOUT": 1.5, "SYSID_MYGCS": 255.0}
 """ArduPilot Rover's failsafe parameters at their defaults (GCS failsafe off, Hold, 1.5 s, GCS id 255);
 no FS_GCS_TIMEOUT, as in Rover 4.x."""
@@ -163,9 +170,13 @@ class AutopilotPeer:
         self.params = dict(params) if params is not None else None
         """Parameters answered to PARAM_REQUEST_READ and changed by PARAM_SET (None: answers none).
         With FS_GCS_ENABLE set and SYSID_MYGCS = the companion's system id, heartbeats from it that stop
-        for FS_TIMEOUT trigger the GCS failsafe: HOLD and a stop at once (`failsafe_at`)."""
+        trigger the GCS failsafe (module docstring): HOLD and a stop at once (`failsafe_at`)."""
         self.failsafe_at: float | None = None
         self._last_companion_heartbeat: float | None = None
+        self._gcs_check_due = 0.0
+        self._gcs_lost_since: float | None = None
+        self.request_times: list[float] = []
+        """When each of `requests` arrived (peer time)."""
         self.yaw_value: float | None = None
         """Attack: the yaw every ATTITUDE reports instead of the true one (e.g. inf)."""
         self.last_telemetry_sent = -math.inf
@@ -252,10 +263,22 @@ class AutopilotPeer:
 
     def _gcs_failsafe(self, now: float) -> None:
         params, last = self.params, self._last_companion_heartbeat
-        if params is None or last is None or self.failsafe_at is not None:
+        if params is None or last is None or self.failsafe_at is not None or now < self._gcs_check_due - EPSILON:
             return
-        watching = params.get("FS_GCS_ENABLE", 0.0) != 0.0 and params.get("FS_ACTION", 0.0) != 0.0
-        if watching and now - last > params.get("FS_TIMEOUT", 1.5):
+        self._gcs_check_due = now + GCS_CHECK_PERIOD
+        if params.get("FS_GCS_ENABLE", 0.0) == 0.0:
+            return
+        if "FS_GCS_TIMEOUT" in params:
+            lost = now - last >= params["FS_GCS_TIMEOUT"] - EPSILON
+        else:
+            lost = now - last > GCS_LOSS + EPSILON
+        if not lost:
+            self._gcs_lost_since = None
+            return
+        if self._gcs_lost_since is None:
+            self._gcs_lost_since = now
+        acts = params.get("FS_ACTION", 0.0) != 0.0 and self.mode != HOLD
+        if acts and now - self._gcs_lost_since > params.get("FS_TIMEOUT", 1.5) + EPSILON:
             self.failsafe_at = now
             self.mode = HOLD
             self._vx = self._yaw_rate = 0.0
@@ -309,6 +332,7 @@ class AutopilotPeer:
         elif kind == "COMMAND_LONG":
             params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
             self.requests.append((msg.command, params))
+            self.request_times.append(now)
             result = mavlink.MAV_RESULT_ACCEPTED
             if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
                 message_id, interval_us = int(params[0]), params[1]

@@ -1,16 +1,23 @@
-"""The pre-flight audit and the autopilot's own failsafes against the SIL vehicle's personalities.
+"""The pre-flight audit, the guardian and the autopilot's own failsafes against the SIL vehicle's personalities.
 
 The SIL autopilots boot with their firmware's failsafe parameters at the firmware's
 defaults and run the firmware's failsafes on the vehicle's clock. The daemon runs in
 lockstep with the vehicle (`--clock vehicle`), so the times asserted are simulated
-seconds whatever the machine's load; once the killed daemon stops answering, the
-vehicle runs on by itself after `--lockstep-timeout` wall seconds.
+seconds whatever the machine's load: the vehicle is paused while the test kills, so
+the kill happens at one vehicle instant, and whatever the guardian sends meanwhile is
+taken at that instant on resume. Once the killed daemon stops answering, the vehicle
+runs on by itself after `--lockstep-timeout` wall seconds. Two deaths:
+
+- the daemon alone (kill -9): its guardian sends zero velocity and HOLD;
+- the daemon and its guardian together (the companion's power cut): only the firmware's
+  failsafe is left, and it must act when the audit's model says, which the audit printed.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -25,11 +32,17 @@ from tests.sil.conftest import LOCKSTEP, ROOT, VehicleProcess
 from vcrl.sil.autopilot import GCS_CHECK_PERIOD, GCS_LOSS_DETECT
 
 LIMIT = 1.5
-"""The audit's default limit (s) on how long a dead companion may leave the rover driving."""
+"""The audit's default limit (s) on how long the daemon's death may leave the rover driving."""
 FIXED_FS_TIMEOUT = 1.0
-"""What --fix-params sets FS_TIMEOUT to for the 1.5 s limit."""
+"""What --fix-params sets FS_TIMEOUT to: its smallest documented value."""
 TICK = 1.0 / 50.0
 """ArduPilot's main loop period at SCHED_LOOP_RATE 50."""
+GUARDIAN_BOUND = 0.1
+"""Vehicle seconds from the kill to the guardian's HOLD: its datagrams are queued while the vehicle is paused
+and taken in the first step after resume, so the bound is the link's delay and a loop pass, not the machine."""
+TOLERANCE = 0.03
+"""Vehicle seconds the failsafe may miss the audit's window by: the physics step (1 ms) on which the 10 Hz checks
+land, and the link's delay for the last heartbeat."""
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +64,8 @@ def finish(proc: subprocess.Popen[str], timeout: float = 90.0) -> tuple[int, lis
     return proc.returncode, [json.loads(line) for line in out.splitlines() if line.startswith("{")], err
 
 
-def start(start_vehicle: Any, personality: str) -> VehicleProcess:
-    return start_vehicle("--personality", personality, *LOCKSTEP, "--lockstep-timeout", "0.5")
+def start(start_vehicle: Any, personality: str, *params: str) -> VehicleProcess:
+    return start_vehicle("--personality", personality, *params, *LOCKSTEP, "--lockstep-timeout", "0.5")
 
 
 def wait_moving(vehicle: VehicleProcess, proc: subprocess.Popen[str], timeout: float = 60.0) -> None:
@@ -64,11 +77,22 @@ def wait_moving(vehicle: VehicleProcess, proc: subprocess.Popen[str], timeout: f
     pytest.fail(f"the rover never drove (daemon exit {proc.poll()})")
 
 
-def kill_and_wait(vehicle: VehicleProcess, proc: subprocess.Popen[str], event: str) -> tuple[float, dict[str, Any]]:
-    """SIGKILL the daemon mid-drive; the vehicle time of the kill and the failsafe event that followed."""
+def guardian_of(proc: subprocess.Popen[str]) -> int:
+    """The daemon's guardian: its one child process (Linux /proc)."""
+    (child,) = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+    return int(child)
+
+
+def kill_and_wait(vehicle: VehicleProcess, proc: subprocess.Popen[str], event: str, *, with_guardian: bool = False,
+                  ) -> tuple[float, list[dict[str, Any]]]:
+    """SIGKILL the daemon mid-drive (and its guardian first, for a dead companion); the vehicle time of the
+    kill and the lines the daemon and its guardian wrote. Waits for `event` and the rover at rest."""
+    guardian = guardian_of(proc)
     killed = float(vehicle.control("pause")["t"])  # time stands still while the daemon dies
+    if with_guardian:
+        os.kill(guardian, signal.SIGKILL)
     os.kill(proc.pid, signal.SIGKILL)
-    proc.wait(timeout=10)
+    out, _ = proc.communicate(timeout=10)  # end of file once the guardian is gone too
     vehicle.control("resume")
     end = time.monotonic() + 60.0
     while time.monotonic() < end and not vehicle.events(event):
@@ -80,8 +104,8 @@ def kill_and_wait(vehicle: VehicleProcess, proc: subprocess.Popen[str], event: s
         time.sleep(0.1)
     time.sleep(0.3)  # a few still states in the truth log
     vehicle.stop()
-    (fired,) = vehicle.events(event)
-    return killed, fired
+    assert vehicle.events(event), f"no {event} event"
+    return killed, [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
 
 def halted_at(vehicle: VehicleProcess, since: float) -> float:
@@ -92,62 +116,89 @@ def halted_at(vehicle: VehicleProcess, since: float) -> float:
     return moving[-1] if moving else since
 
 
+def audit_window(lines: list[dict[str, Any]]) -> tuple[float, float]:
+    """The (earliest, latest) seconds after the companion's death the daemon's passing audit printed."""
+    (passed,) = [n["text"] for n in lines if n.get("kind") == "audit" and "--fix-params:" not in n["text"]]
+    latest = float(re.search(r"the companion's death: stopped within (\d+\.\d+) s", passed).group(1))  # type: ignore[union-attr]
+    earliest = float(re.search(r"(\d+\.\d+)-\d+\.\d+ s after", passed).group(1))  # type: ignore[union-attr]
+    return earliest, latest
+
+
 def test_ardupilot_defaults_are_refused_naming_the_parameters(start_vehicle, bundle: Path) -> None:
     vehicle = start(start_vehicle, "ardupilot")
     code, _, err = finish(daemon(bundle, vehicle, "ardupilot"))
     assert code == 2, err
-    assert "pre-flight audit: a dead companion leaves the robot driving 3 s (limit 1.5 s)" in err
-    for shown in ("FS_GCS_ENABLE=0", "FS_ACTION=2", "FS_TIMEOUT=1.5", "SYSID_MYGCS=255", "--fix-params"):
+    assert "pre-flight audit: the daemon's death: stopped within 0.10 s (limit 1.5 s)" in err
+    assert "the companion's death: nothing stops the robot (limit 3.5 s)" in err
+    for shown in ("FS_GCS_ENABLE=0", "FS_ACTION=2", "FS_TIMEOUT=1.5", "SYSID_MYGCS=255",
+                  "--fix-params sets FS_GCS_ENABLE=1, SYSID_MYGCS=1, FS_TIMEOUT=1"):
         assert shown in err, shown
     assert not vehicle.events("armed"), "refused before it armed"
 
 
-def test_fix_params_passes_and_the_gcs_failsafe_holds_the_rover_after_kill_9(start_vehicle, bundle: Path) -> None:
+def test_without_the_guardian_ardupilot_is_refused_whatever_its_parameters(start_vehicle, bundle: Path) -> None:
     vehicle = start(start_vehicle, "ardupilot")
+    code, _, err = finish(daemon(bundle, vehicle, "ardupilot", "--no-guardian", "--fix-params"))
+    assert code == 2, err
+    assert "the daemon's death: stopped within 3.02 s (limit 1.5 s): no guardian: GUIDED's 3 s" in err
+    assert "no parameter values bring it within the limits" in err
+    assert not vehicle.events("param") and not vehicle.events("armed")
+
+
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_kill_9_of_the_daemon_the_guardian_holds_the_rover_at_once(start_vehicle, bundle: Path,
+                                                                   personality: str) -> None:
+    vehicle = start(start_vehicle, personality)
+    proc = daemon(bundle, vehicle, personality, "--fix-params")
+    wait_moving(vehicle, proc)
+    killed, lines = kill_and_wait(vehicle, proc, "mode")
+    (said,) = [n for n in lines if n.get("kind") == "guardian"]
+    assert said["sent"] == 10 and said["send_failures"] == 0, said
+    print(f"{personality}: guardian's first stop {said['first_stop_ms']} ms (wall) after the daemon's end of file")
+    holds = [e for e in vehicle.events("mode") if e["t"] >= killed]
+    assert holds and holds[0]["to"] == "HOLD" and holds[0]["reason"] == "command", holds
+    assert holds[0]["t"] - killed <= GUARDIAN_BOUND < LIMIT
+    assert not vehicle.events("gcs_failsafe") and not vehicle.events("offboard_loss")  # HOLD came first
+    assert halted_at(vehicle, killed) - killed <= GUARDIAN_BOUND + 2.0 / 1.1  # the decel ramp from 2 m/s
+
+
+@pytest.mark.parametrize("params", [(), ("--param", "FS_GCS_TIMEOUT=5")], ids=["rover-4.x", "fs-gcs-timeout"])
+def test_kill_9_of_daemon_and_guardian_the_gcs_failsafe_holds_when_the_audit_said(start_vehicle, bundle: Path,
+                                                                                   params: tuple[str, ...]) -> None:
+    vehicle = start(start_vehicle, "ardupilot", *params)
     proc = daemon(bundle, vehicle, "ardupilot", "--fix-params")
     wait_moving(vehicle, proc)
-    out = proc.stdout
-    killed, fired = kill_and_wait(vehicle, proc, "gcs_failsafe")
-    assert out is not None
-    notices = [json.loads(line) for line in out.read().splitlines() if line.startswith("{")]
-    fixes = " ".join(n["text"] for n in notices if n.get("kind") == "audit")
+    killed, lines = kill_and_wait(vehicle, proc, "gcs_failsafe", with_guardian=True)
+    fixes = " ".join(n["text"] for n in lines if n.get("kind") == "audit")
     assert "--fix-params: setting FS_GCS_ENABLE=1 (was 0)" in fixes and "SYSID_MYGCS=1" in fixes
-    params = {e["name"]: e["value"] for e in vehicle.events("param")}
-    assert params["FS_GCS_ENABLE"] == 1.0 and params["SYSID_MYGCS"] == 1.0
-    assert params["FS_TIMEOUT"] == FIXED_FS_TIMEOUT
-    # Rover 4.x: the GCS counts as lost 2 s after its last heartbeat (10 Hz check), then FS_TIMEOUT more.
+    set_to = {e["name"]: e["value"] for e in vehicle.events("param")}
+    assert set_to["FS_GCS_ENABLE"] == 1.0 and set_to["SYSID_MYGCS"] == 1.0 and set_to["FS_TIMEOUT"] == FIXED_FS_TIMEOUT
+    if params:
+        assert set_to["FS_GCS_TIMEOUT"] == 2.0  # its smallest documented value
+    assert not [n for n in lines if n.get("kind") == "guardian"], "the guardian died with the daemon"
+    earliest, latest = audit_window(lines)
+    (fired,) = vehicle.events("gcs_failsafe")
+    print(f"firmware path: GCS failsafe {fired['t'] - killed:.3f} s after the kill; audit said {earliest}-{latest} s")
+    assert earliest - TOLERANCE <= fired["t"] - killed <= latest + TOLERANCE
     since_heartbeat = fired["t"] - fired["last_heartbeat"]
-    assert GCS_LOSS_DETECT + FIXED_FS_TIMEOUT < since_heartbeat <= GCS_LOSS_DETECT + FIXED_FS_TIMEOUT + 2 * GCS_CHECK_PERIOD + TICK
-    assert fired["action"] == 2
-    modes = [(e["to"], e["reason"]) for e in vehicle.events("mode")]
-    assert ("HOLD", "gcs failsafe") in modes or vehicle.events("guided_timeout"), modes
-    assert halted_at(vehicle, killed) > killed
+    assert GCS_LOSS_DETECT + FIXED_FS_TIMEOUT < since_heartbeat <= latest + TOLERANCE
+    assert fired["action"] == 2 and ("HOLD", "gcs failsafe") in [(e["to"], e["reason"]) for e in vehicle.events("mode")]
 
 
-@pytest.mark.xfail(strict=True, reason="Rover 4.x waits a hard-coded 2 s for the GCS heartbeat before FS_TIMEOUT "
-                   "starts (and the daemon heartbeats at 1 Hz); runtime/audit.py counts FS_TIMEOUT alone")
-def test_after_fix_params_kill_9_stops_the_ardupilot_rover_within_the_limit(start_vehicle, bundle: Path) -> None:
-    vehicle = start(start_vehicle, "ardupilot")
-    proc = daemon(bundle, vehicle, "ardupilot", "--fix-params")
-    wait_moving(vehicle, proc)
-    killed, fired = kill_and_wait(vehicle, proc, "gcs_failsafe")
-    assert fired["t"] - killed <= LIMIT
-
-
-def test_px4_defaults_pass_and_offboard_loss_holds_the_rover_after_kill_9(start_vehicle, bundle: Path) -> None:
+def test_px4_defaults_pass_and_offboard_loss_holds_when_the_audit_said(start_vehicle, bundle: Path) -> None:
     vehicle = start(start_vehicle, "px4")
     proc = daemon(bundle, vehicle, "px4")
     wait_moving(vehicle, proc)
-    out = proc.stdout
-    killed, fired = kill_and_wait(vehicle, proc, "offboard_loss")
-    assert out is not None
-    audit = [json.loads(line) for line in out.read().splitlines() if '"audit"' in line]
-    assert any("COM_OF_LOSS_T=1" in n["text"] and "COM_OBL_RC_ACT=0" in n["text"] for n in audit), audit
+    killed, lines = kill_and_wait(vehicle, proc, "offboard_loss", with_guardian=True)
+    audit = [n["text"] for n in lines if n.get("kind") == "audit"]
+    assert any("COM_OF_LOSS_T=1" in text and "COM_OBL_RC_ACT=0" in text for text in audit), audit
     assert not vehicle.events("param"), "PX4's defaults pass: nothing set"
+    (fired,) = vehicle.events("offboard_loss")
     assert fired["action"] == 0  # Position mode, which without RC falls back to Hold
-    assert fired["t"] - killed <= 1.0 + TICK + 0.05 < LIMIT  # COM_OF_LOSS_T after the last setpoint
+    earliest, latest = audit_window(lines)
+    print(f"firmware path: offboard loss {fired['t'] - killed:.3f} s after the kill; audit said {earliest}-{latest} s")
+    assert earliest - TOLERANCE <= fired["t"] - killed <= latest + TOLERANCE
     assert ("HOLD", "offboard loss") in [(e["to"], e["reason"]) for e in vehicle.events("mode")]
-    assert halted_at(vehicle, killed) - killed <= LIMIT + 2.0 / 1.1  # HOLD, then the decel ramp from 2 m/s
 
 
 def test_px4_a_long_offboard_loss_timeout_is_refused_and_fixed(start_vehicle, bundle: Path) -> None:
@@ -231,6 +282,24 @@ def test_the_gcs_failsafe_fires_2_s_plus_fs_timeout_after_the_last_heartbeat_and
     assert rover.mode == "HOLD"
     _fly(rover, 10.0, 12.0, heartbeat_from=7, heartbeat_until=12.0)  # the GCS is back
     assert any(e.get("text") == "GCS Failsafe Cleared" for e in rover.events)
+
+
+@pytest.mark.parametrize("gcs_timeout", [None, 2.0, 5.0], ids=["rover-4.x", "fs-gcs-timeout-2", "fs-gcs-timeout-5"])
+@pytest.mark.parametrize("phase", [0.0, 0.02, 0.5, 0.98])
+def test_the_audits_window_holds_the_failsafe_wherever_between_heartbeats_the_companion_dies(
+        gcs_timeout: float | None, phase: float) -> None:
+    from vcrl.runtime.audit import ardupilot_stop
+
+    params = {"FS_GCS_ENABLE": 1.0, "SYSID_MYGCS": 7.0, "FS_ACTION": 2.0, "FS_TIMEOUT": 1.0}
+    if gcs_timeout is not None:
+        params["FS_GCS_TIMEOUT"] = gcs_timeout
+    rover = _rover(**params)
+    rover.set_mode("GUIDED", 0.0, "test")
+    death = 5.0 + phase  # 1 Hz heartbeats (the daemon's rate) at whole seconds, the last at 5 s
+    _fly(rover, 0.0, death + 10.0, heartbeat_from=7, heartbeat_until=death)
+    (fired,) = _failsafes(rover)
+    stop = ardupilot_stop(params, 7, heartbeat_period=1.0)
+    assert stop.earliest <= float(fired["t"]) - death <= stop.latest, (fired, stop)
 
 
 @pytest.mark.parametrize(("params", "heartbeat_from", "why"), [
