@@ -150,35 +150,47 @@ def test_the_audit_refuses_default_failsafes_and_fix_params_makes_kill_9_stop_th
     import os
     import signal as signals
 
-    from tests.runtime.mavlink_peer import ARDUPILOT_DEFAULTS
+    from tests.runtime.mavlink_peer import ARDUPILOT_DEFAULTS, HOLD
 
     with AutopilotPeer(north=0.0, east=-26.0, yaw_ned=yaw_ned_from_enu(0.0), params=ARDUPILOT_DEFAULTS).start() as peer:
         code, _, err = run(bundle, peer, "--max-wait", "10")
         assert code == 2, err
-        assert "pre-flight audit: a dead companion leaves the robot driving 3 s (limit 1.5 s)" in err
+        assert "pre-flight audit: the daemon's death: stopped within 0.10 s (limit 1.5 s)" in err
+        assert "the companion's death: nothing stops the robot (limit 3.5 s)" in err
         assert "FS_GCS_ENABLE=0" in err and "SYSID_MYGCS=255" in err and "--fix-params" in err
         assert not any(c.vx > 0.0 for c in peer.commands)  # refused before it moved
 
     # Lockstep: the peer's clock is simulated; once the killed daemon stops answering, the peer runs on
     # after 0.5 s of wall time, and its failsafe acts on simulated time, whatever the machine's load.
-    with AutopilotPeer(north=0.0, east=-26.0, yaw_ned=yaw_ned_from_enu(0.0), params=ARDUPILOT_DEFAULTS,
-                       lockstep_hz=80.0, lockstep_timeout=0.5).start() as peer:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "vcrl.runtime", str(bundle), "--connect", peer.url, "--rt-priority", "0",
-             "--json-log", "--fix-params", "--max-wait", "10", *LOCKSTEP],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )
-        end = time.monotonic() + 60.0
-        while time.monotonic() < end and not any(c.vx > 0.5 for c in peer.commands_since(0.0)):
-            time.sleep(0.01)
-        assert peer.params is not None and peer.params["FS_GCS_ENABLE"] == 1.0 and peer.params["SYSID_MYGCS"] == 1.0
-        killed = peer.now()
-        os.kill(proc.pid, signals.SIGKILL)
-        out, _ = proc.communicate(timeout=10)
-        end = time.monotonic() + 30.0
-        while peer.failsafe_at is None and time.monotonic() < end:
-            time.sleep(0.05)
-        stopped = peer.failsafe_at
-    assert stopped is not None and stopped - killed <= 1.5  # FS_TIMEOUT 1.0 s after the last heartbeat
-    fixes = [json.loads(line) for line in out.splitlines() if '"audit"' in line]
-    assert any("--fix-params: setting FS_GCS_ENABLE=1 (was 0)" in n["text"] for n in fixes)
+    for with_guardian in (False, True):
+        with AutopilotPeer(north=0.0, east=-26.0, yaw_ned=yaw_ned_from_enu(0.0), params=ARDUPILOT_DEFAULTS,
+                           lockstep_hz=80.0, lockstep_timeout=0.5).start() as peer:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "vcrl.runtime", str(bundle), "--connect", peer.url, "--rt-priority", "0",
+                 "--json-log", "--fix-params", "--max-wait", "10", *LOCKSTEP],
+                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            )
+            end = time.monotonic() + 60.0
+            while time.monotonic() < end and not any(c.vx > 0.5 for c in peer.commands_since(0.0)):
+                time.sleep(0.01)
+            assert peer.params is not None and peer.params["FS_GCS_ENABLE"] == 1.0 and peer.params["SYSID_MYGCS"] == 1.0
+            (guardian,) = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+            killed = peer.now()
+            if with_guardian:
+                os.kill(int(guardian), signals.SIGKILL)
+            os.kill(proc.pid, signals.SIGKILL)
+            out, _ = proc.communicate(timeout=10)
+            end = time.monotonic() + 30.0
+            while peer.failsafe_at is None and peer.mode != HOLD and time.monotonic() < end:
+                time.sleep(0.05)
+            time.sleep(0.2)
+            stopped, failsafe = peer.mode == HOLD, peer.failsafe_at
+            holds = [t for (command, params), t in zip(peer.requests, peer.request_times, strict=True)
+                     if command == 176 and params[1] == HOLD]
+        assert stopped
+        if with_guardian:  # the companion's death: the firmware's GCS failsafe, 2 s + FS_TIMEOUT 1 s after
+            assert failsafe is not None and not holds and 2.0 <= failsafe - killed <= 3.22
+        else:  # the daemon's death: its guardian's HOLD, at once
+            assert failsafe is None and holds and holds[0] - killed <= 0.1
+        fixes = [json.loads(line) for line in out.splitlines() if '"audit"' in line]
+        assert any("--fix-params: setting FS_GCS_ENABLE=1 (was 0)" in n["text"] for n in fixes)
