@@ -29,6 +29,8 @@ def test_the_unit_file_verifies(tmp_path: Path) -> None:
     vcrl = Path(sys.executable).with_name("vcrl")
     text = UNIT.read_text(encoding="utf-8")
     assert INSTALLED in text and "WatchdogSec=" in text and "Type=notify" in text
+    # The guardian must outlive the daemon's death long enough to send the stop: not KillMode=mixed.
+    assert "\nKillMode=control-group\n" in text and "SendSIGKILL=no" not in text
     unit = tmp_path / UNIT.name
     unit.write_text(text.replace(INSTALLED, str(vcrl)), encoding="utf-8")
     proc = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
