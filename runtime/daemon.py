@@ -323,6 +323,9 @@ class Daemon:
             self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
         where = self.link.config.placement
         self._emit_notice(self.clock.now(), "placement", _describe_placement(where, self.config.frame_offset is not None))
+        if self.guardian is not None and self.guardian.process is not None:
+            self._emit_notice(self.clock.now(), "guardian_watch", f"guardian pid {self.guardian.process.pid}: should "
+                              "this daemon die without a word, it sends zero velocity and HOLD at once")
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         del frame

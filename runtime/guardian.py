@@ -20,10 +20,12 @@ holds the other. Over it, never through argv or the environment, the daemon hand
 - `bye`: the daemon is ending on its own (it has sent its zero command and --on-finish).
 
 When the socket reaches end of file without `bye`, the daemon is dead: the guardian
-sends zero velocity and the HOLD request (`MavlinkLink.stop` and `request_hold`, the
-very messages the daemon sends, signed with timestamps past any the daemon can have
-used) `STOP_REPEATS` times over `STOP_WINDOW`, writes one JSON line to stdout (the
-journal) and exits. It ignores SIGTERM, SIGINT, SIGHUP, SIGQUIT and SIGABRT: a terminal's
+sends zero velocity and the HOLD request (`stop_frames`: byte for byte what
+`MavlinkLink.stop` and `request_hold` send, signed with timestamps past any the daemon
+can have used) `STOP_REPEATS` times over `STOP_WINDOW`, writes one JSON line to stdout
+(the journal) and exits. It imports only the standard library and runtime.wire /
+runtime.signing (pymavlink's message layouts), not the link, numpy or ONNX Runtime: about
+25 MB, ready in a fraction of a second. It ignores SIGTERM, SIGINT, SIGHUP, SIGQUIT and SIGABRT: a terminal's
 Ctrl-C, systemd's stop (KillMode=control-group signals every process of the unit) and
 the watchdog's abort must not take it down with the daemon; the pipe alone says whether
 the daemon ended well. Only the daemon's end-of-file or `bye` ends it (or SIGKILL).
@@ -47,6 +49,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from vcrl.runtime.link import MavlinkLink
+    from vcrl.runtime.wire import Signer
 
 STOP_REPEATS = 5
 """Zero velocity + HOLD sent this many times (UDP may drop one)..."""
@@ -62,6 +65,17 @@ LIVENESS_PERIOD = 1.0
 """How often the daemon checks that the guardian still runs (s)."""
 MESSAGE_BYTES = 65536
 IGNORED_SIGNALS = ("SIGTERM", "SIGINT", "SIGHUP", "SIGQUIT", "SIGABRT")
+COMPANION_COMPONENT = 191
+"""MAV_COMP_ID_ONBOARD_COMPUTER: the daemon's component id (runtime.link)."""
+MAV_CMD_DO_SET_MODE = 176
+CUSTOM_MODE_ENABLED = 1.0
+"""MAV_MODE_FLAG_CUSTOM_MODE_ENABLED."""
+STOP_COMMANDS: dict[str, tuple[int, int, tuple[float, ...]]] = {
+    "ardupilot": (8, 1511, (CUSTOM_MODE_ENABLED, 4.0)),
+    "px4": (1, 3527, (CUSTOM_MODE_ENABLED, 4.0, 3.0)),
+}
+"""Per profile: the zero target's frame and type_mask (BODY_NED with vx, vy, yaw_rate; LOCAL_NED with
+vx, vy, vz) and DO_SET_MODE's parameters (Rover HOLD = 4; PX4 AUTO = 4, LOITER = 3), as runtime.link's."""
 
 
 @dataclass(frozen=True)
@@ -202,12 +216,8 @@ class _Watch:
 class _Inherited:
     """The daemon's transport descriptor, written to after the daemon is gone (never read: that is the daemon's)."""
 
-    datagrams = True
-    peer: object | None = None
-
     def __init__(self, fd: int, peer: tuple[str, int] | None) -> None:
         self.fd = fd
-        self.peer = peer
         self.address = peer
         self.sock: socket.socket | None = None
         self.connected = False
@@ -220,15 +230,6 @@ class _Inherited:
         with contextlib.suppress(OSError):
             self.sock.getpeername()
             self.connected = True
-
-    def fileno(self) -> int:
-        return self.fd
-
-    def receive(self) -> list[tuple[bytes, object]]:
-        return []
-
-    def latch(self, source: object) -> None:
-        del source
 
     def send(self, data: bytes) -> bool:
         try:
@@ -269,6 +270,9 @@ def _watch(sock: socket.socket) -> _Watch:
                 link_id=int(s["link_id"]), signing_store=None if s["signing_store"] is None else Path(s["signing_store"]),
             )
             sock.send(b'{"ready": true}')
+            # After the answer, so the daemon's start does not wait for them; before the daemon can drive.
+            import vcrl.runtime.signing
+            import vcrl.runtime.wire  # noqa: F401
         elif "link" in message and fds:
             if watch.fd is not None:
                 os.close(watch.fd)
@@ -305,7 +309,28 @@ def _signing_state(config: GuardianConfig, watch: _Watch, now: float) -> Any:
     return state
 
 
-def _stop(watch: _Watch, died: float) -> dict[str, object]:
+def stop_frames(profile: str, system_id: int, autopilot_component: int, seq: int, boot_ms: int,
+                signer: Signer | None = None) -> list[bytes]:
+    """The zero velocity target and the HOLD request, as two MAVLink 2 frames (sequence numbers seq, seq + 1)."""
+    from vcrl.runtime.wire import encode
+
+    frame, mask, mode = STOP_COMMANDS[profile]
+    params = (list(mode) + [0.0] * 7)[:7]
+    target = encode(
+        "set_position_target_local_ned", seq & 0xFF, system_id, COMPANION_COMPONENT, signer,
+        time_boot_ms=boot_ms & 0xFFFFFFFF, x=0.0, y=0.0, z=0.0, vx=0.0, vy=0.0, vz=0.0, afx=0.0, afy=0.0, afz=0.0,
+        yaw=0.0, yaw_rate=0.0, type_mask=mask, target_system=system_id, target_component=autopilot_component,
+        coordinate_frame=frame,
+    )
+    hold = encode(
+        "command_long", (seq + 1) & 0xFF, system_id, COMPANION_COMPONENT, signer, target_system=system_id,
+        target_component=autopilot_component, command=MAV_CMD_DO_SET_MODE, confirmation=0, param1=params[0],
+        param2=params[1], param3=params[2], param4=params[3], param5=params[4], param6=params[5], param7=params[6],
+    )
+    return [target, hold]
+
+
+def _stop(watch: _Watch, died: float, started: float) -> dict[str, object]:
     """Send the stop for a dead daemon; the journal line's fields."""
     config = watch.setup
     line: dict[str, object] = {"type": "notice", "kind": "guardian", "sent": 0}
@@ -316,30 +341,26 @@ def _stop(watch: _Watch, died: float) -> dict[str, object]:
         line["text"] = (f"the daemon died; the vehicle was {'armed' if watch.armed else 'disarmed'} in {watch.mode}, "
                         f"not the daemon's to stop ({config.expected_mode}, armed): nothing sent")
         return line
-    from vcrl.runtime.link import LinkConfig, MavlinkLink, Profile
-    from vcrl.runtime.telemetry import MonotonicClock
-
     transport = _Inherited(watch.fd, watch.peer)
-    link = MavlinkLink(LinkConfig(url=config.url, profile=Profile(config.profile), system_id=config.system_id,
-                                  autopilot_component=config.autopilot_component), MonotonicClock())
-    link.transport = transport
-    if config.signing_key is not None:
-        link.signing = _signing_state(config, watch, time.monotonic())
+    signing = None if config.signing_key is None else _signing_state(config, watch, time.monotonic())
     first: float | None = None
-    sent = 0
+    sent = failures = 0
     for i in range(STOP_REPEATS):
-        link.stop(0.0)
-        link.request_hold()
+        boot_ms = int((time.monotonic() - started) * 1e3)
+        for frame in stop_frames(config.profile, config.system_id, config.autopilot_component, 2 * i, boot_ms,
+                                 signing):
+            if transport.send(frame):
+                sent += 1
+            else:
+                failures += 1
         if first is None:
             first = time.monotonic() - died
-        sent += 2
         if i + 1 < STOP_REPEATS:
             time.sleep(STOP_WINDOW / (STOP_REPEATS - 1))
-    failures = link.counters.send_failures
-    if link.signing is not None:
-        link.signing.close()
+    if signing is not None:
+        signing.close()
     transport.close()
-    line.update(sent=sent - failures, send_failures=failures, first_stop_ms=round((first or 0.0) * 1e3, 3))
+    line.update(sent=sent, send_failures=failures, first_stop_ms=round((first or 0.0) * 1e3, 3))
     line["text"] = (f"the daemon died without a word: zero velocity and HOLD sent {STOP_REPEATS} times over "
                     f"{STOP_WINDOW:g} s, the first {line['first_stop_ms']} ms after its end of file")
     return line
@@ -354,18 +375,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      description="the vcrl daemon's dead-man guardian (started by the daemon)")
     parser.add_argument("--fd", type=int, required=True, help="the daemon's socket (inherited)")
     args = parser.parse_args(argv)
-    from vcrl.runtime.run_cli import lean_pymavlink
-
-    lean_pymavlink()
-    import vcrl.runtime.link  # noqa: F401  (imported before the daemon can die: the stop must not wait for it)
-
+    started = time.monotonic()
     sock = socket.socket(fileno=args.fd)
     watch = _watch(sock)
     died = time.monotonic()
     sock.close()
     if watch.clean:
         return 0
-    line = _stop(watch, died)
+    line = _stop(watch, died, started)
     sys.stdout.write(json.dumps(line) + "\n")
     sys.stdout.flush()
     return 0

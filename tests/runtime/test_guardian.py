@@ -280,3 +280,68 @@ def test_a_clean_end_or_ctrl_c_sends_nothing_beyond_on_finish(bundle: Path, endi
     assert [n for n in lines if n.get("kind") == "on_finish"]
     assert len(holds) == 1, holds  # --on-finish hold's request, and no guardian's
     assert not [n for n in lines if n.get("kind") == "guardian"]
+
+
+class _Capture:
+    """A transport that keeps what the link writes."""
+
+    datagrams = True
+    peer = ("127.0.0.1", 9)
+
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def send(self, data: bytes) -> bool:
+        self.sent.append(data)
+        return True
+
+    def close(self) -> None:
+        pass
+
+
+class _Frozen:
+    def now(self) -> float:
+        return 0.0
+
+
+@pytest.mark.parametrize("profile", ["ardupilot", "px4"])
+@pytest.mark.parametrize("signed", [False, True])
+def test_the_guardians_frames_are_byte_for_byte_the_links_stop_and_hold(profile: str, signed: bool) -> None:
+    from vcrl.runtime.guardian import stop_frames
+    from vcrl.runtime.link import LinkConfig, MavlinkLink, Profile
+
+    link = MavlinkLink(LinkConfig(url="udpout:127.0.0.1:9", profile=Profile(profile), system_id=3,
+                                  autopilot_component=2), _Frozen())
+    capture = _Capture()
+    link.transport = capture  # type: ignore[assignment]
+    link.signing = SigningState(KEY, None, wall_clock=lambda: 1.6e9) if signed else None
+    link.stop(0.0)
+    link.request_hold()
+    signer = SigningState(KEY, None, wall_clock=lambda: 1.6e9) if signed else None
+    assert stop_frames(profile, 3, 2, seq=1, boot_ms=0, signer=signer) == capture.sent
+
+
+def test_a_daemon_whose_guardian_dies_stops_the_mission(bundle: Path) -> None:
+    from tests.runtime.mavlink_peer import AutopilotPeer
+    from vcrl.core.frames import yaw_ned_from_enu
+
+    with AutopilotPeer(north=0.0, east=-26.0, yaw_ned=yaw_ned_from_enu(0.0), lockstep_hz=80.0).start() as peer:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "vcrl.runtime", str(bundle), "--connect", peer.url, "--rt-priority", "0",
+             "--json-log", "--frame-offset=0,0,0", "--max-wait", "20", "--clock", "vehicle"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        end = time.monotonic() + 60.0
+        while time.monotonic() < end and not any(c.vx > 0.5 for c in peer.commands_since(0.0)):
+            time.sleep(0.01)
+        (guardian,) = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        os.kill(int(guardian), signal.SIGKILL)
+        lost = peer.now()
+        out, err = proc.communicate(timeout=60)
+        later = peer.commands_since(lost)
+    assert proc.returncode == 3, err
+    summary = json.loads(out.splitlines()[-1])
+    assert summary["reason"] == "guardian_lost" and "the daemon's death would go unguarded" in summary["detail"]
+    stopped = next(i for i, c in enumerate(later) if c.vx == 0.0)
+    assert later[stopped].time - lost <= 1.1  # checked once a second on the daemon's clock
+    assert all(c.vx == 0.0 for c in later[stopped:])
