@@ -306,7 +306,7 @@ class Daemon:
             self.link.open()
             if self.config.guardian:
                 self.guardian = Guardian(GuardianConfig(
-                    url=self.config.connect, profile=self.config.profile.value, system_id=self.config.system_id,
+                    profile=self.config.profile.value, system_id=self.config.system_id,
                     autopilot_component=self.link.config.autopilot_component,
                     expected_mode=self.config.profile.expected_mode, signing_key=self.link.config.signing_key,
                     link_id=0 if self.link.signing is None else self.link.signing.link_id,

@@ -7,8 +7,8 @@ subprocess (fork + exec at once: a process that holds ONNX Runtime's threads is 
 forked to run Python) and keeps one end of a Unix SEQPACKET socket pair; the guardian
 holds the other. Over it, never through argv or the environment, the daemon hands:
 
-- `setup`: link URL, profile, system and autopilot component ids, and with signing the
-  key, the link id and the signing-state file;
+- `setup`: profile, system and autopilot component ids, the mode that is the daemon's, and
+  with signing the key, the link id and the signing-state file;
 - `link`: the transport's file descriptor itself (SCM_RIGHTS) and the autopilot's address
   once known, again whenever they change (a udpin latch, a tcpin accept). Sharing the
   descriptor, the guardian speaks from the daemon's own address, port and serial device
@@ -25,10 +25,12 @@ sends zero velocity and the HOLD request (`stop_frames`: byte for byte what
 can have used) `STOP_REPEATS` times over `STOP_WINDOW`, writes one JSON line to stdout
 (the journal) and exits. It imports only the standard library and runtime.wire /
 runtime.signing (pymavlink's message layouts), not the link, numpy or ONNX Runtime: about
-25 MB, ready in a fraction of a second. It ignores SIGTERM, SIGINT, SIGHUP, SIGQUIT and SIGABRT: a terminal's
-Ctrl-C, systemd's stop (KillMode=control-group signals every process of the unit) and
-the watchdog's abort must not take it down with the daemon; the pipe alone says whether
-the daemon ended well. Only the daemon's end-of-file or `bye` ends it (or SIGKILL).
+27 MB, ready in under 0.1 s.
+
+It ignores SIGTERM, SIGINT, SIGHUP, SIGQUIT and SIGABRT: a terminal's Ctrl-C, systemd's
+stop (KillMode=control-group signals every process of the unit) and the watchdog's abort
+must not take it down with the daemon; the pipe alone says whether the daemon ended well.
+Only the daemon's end of file or `bye` ends it (or SIGKILL).
 """
 
 from __future__ import annotations
@@ -82,7 +84,6 @@ vx, vy, vz) and DO_SET_MODE's parameters (Rover HOLD = 4; PX4 AUTO = 4, LOITER =
 class GuardianConfig:
     """What the guardian needs to speak for the daemon."""
 
-    url: str
     profile: str
     """`ardupilot` or `px4` (runtime.link.Profile's values)."""
     system_id: int
@@ -128,7 +129,7 @@ class Guardian:
         self._sock = ours
         c = self.config
         ours.sendall(json.dumps({"setup": {
-            "url": c.url, "profile": c.profile, "system_id": c.system_id, "autopilot_component": c.autopilot_component,
+            "profile": c.profile, "system_id": c.system_id, "autopilot_component": c.autopilot_component,
             "expected_mode": c.expected_mode, "signing_key": None if c.signing_key is None else c.signing_key.hex(),
             "link_id": c.link_id, "signing_store": None if c.signing_store is None else str(c.signing_store),
         }}).encode())
@@ -152,7 +153,7 @@ class Guardian:
             if current != self._sent_link:
                 peer = transport.peer
                 address = list(peer) if isinstance(peer, tuple) else None
-                if self._send({"link": {"peer": address, "datagrams": transport.datagrams}}, current[0]):
+                if self._send({"link": {"peer": address}}, current[0]):
                     self._sent_link = current
         vehicle = link.vehicle()
         if (vehicle is not None and (vehicle.mode, vehicle.armed) != self._sent_vehicle
@@ -264,7 +265,7 @@ def _watch(sock: socket.socket) -> _Watch:
         if "setup" in message:
             s = message["setup"]
             watch.setup = GuardianConfig(
-                url=s["url"], profile=s["profile"], system_id=int(s["system_id"]),
+                profile=s["profile"], system_id=int(s["system_id"]),
                 autopilot_component=int(s["autopilot_component"]), expected_mode=s["expected_mode"],
                 signing_key=None if s["signing_key"] is None else bytes.fromhex(s["signing_key"]),
                 link_id=int(s["link_id"]), signing_store=None if s["signing_store"] is None else Path(s["signing_store"]),
@@ -383,8 +384,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if watch.clean:
         return 0
     line = _stop(watch, died, started)
-    sys.stdout.write(json.dumps(line) + "\n")
-    sys.stdout.flush()
+    with contextlib.suppress(OSError):  # the journal gone too: the stop went out, which is what counts
+        sys.stdout.write(json.dumps(line) + "\n")
+        sys.stdout.flush()
     return 0
 
 

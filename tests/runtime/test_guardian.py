@@ -28,8 +28,8 @@ TIMEOUT = 20.0
 
 
 class _Transport:
-    def __init__(self, fd: int, peer: object, datagrams: bool) -> None:
-        self.fd, self.peer, self.datagrams = fd, peer, datagrams
+    def __init__(self, fd: int, peer: object) -> None:
+        self.fd, self.peer = fd, peer
 
     def fileno(self) -> int:
         return self.fd
@@ -52,12 +52,12 @@ def stand_in_daemon() -> None:
     spec = json.loads(sys.argv[1])
     if spec["serial"]:
         fd = os.open(spec["serial"], os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        transport = _Transport(fd, spec["serial"], datagrams=False)
+        transport = _Transport(fd, spec["serial"])
     else:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.connect(("127.0.0.1", spec["port"]))
         sock.setblocking(False)
-        transport = _Transport(sock.fileno(), sock.getpeername(), datagrams=True)
+        transport = _Transport(sock.fileno(), sock.getpeername())
     signing = None
     key = None if spec["key"] is None else bytes.fromhex(spec["key"])
     if key is not None:
@@ -65,7 +65,7 @@ def stand_in_daemon() -> None:
         signing.open()
         signing.timestamp = spec["timestamp"]
     guardian = Guardian(GuardianConfig(
-        url="udpout:127.0.0.1:1", profile=spec["profile"], system_id=1, autopilot_component=1,
+        profile=spec["profile"], system_id=1, autopilot_component=1,
         expected_mode=spec["expected_mode"], signing_key=key,
         signing_store=None if spec["store"] is None else Path(spec["store"]),
     ))
