@@ -42,7 +42,7 @@ GUARDIAN_BOUND = 0.1
 and taken in the first step after resume, so the bound is the link's delay and a loop pass, not the machine."""
 TOLERANCE = 0.03
 """Vehicle seconds the failsafe may miss the audit's window by: the physics step (1 ms) on which the 10 Hz checks
-land, and the link's delay for the last heartbeat."""
+land, the link's delay for the last heartbeat, and (PX4) the last setpoint's age at the kill, up to one 80 Hz tick."""
 
 
 @pytest.fixture(scope="module")
@@ -154,9 +154,10 @@ def test_kill_9_of_the_daemon_the_guardian_holds_the_rover_at_once(start_vehicle
     killed, lines = kill_and_wait(vehicle, proc, "mode")
     (said,) = [n for n in lines if n.get("kind") == "guardian"]
     assert said["sent"] == 10 and said["send_failures"] == 0, said
-    print(f"{personality}: guardian's first stop {said['first_stop_ms']} ms (wall) after the daemon's end of file")
     holds = [e for e in vehicle.events("mode") if e["t"] >= killed]
     assert holds and holds[0]["to"] == "HOLD" and holds[0]["reason"] == "command", holds
+    print(f"{personality}: HOLD {holds[0]['t'] - killed:.3f} s (vehicle) after the kill; the guardian's first stop "
+          f"{said['first_stop_ms']} ms (wall) after the daemon's end of file")
     assert holds[0]["t"] - killed <= GUARDIAN_BOUND < LIMIT
     assert not vehicle.events("gcs_failsafe") and not vehicle.events("offboard_loss")  # HOLD came first
     assert halted_at(vehicle, killed) - killed <= GUARDIAN_BOUND + 2.0 / 1.1  # the decel ramp from 2 m/s
