@@ -160,7 +160,7 @@ def _judge(profile: Profile, params: Mapping[str, float], system_id: int, limit:
         stop = px4_stop(params)
         unguarded, unguarded_how = stop.latest, f"no guardian: {stop.how}"
     if guardian:
-        daemon, daemon_how = GUARDIAN_REACTION, "the guardian sends zero velocity and HOLD as it dies"
+        daemon, daemon_how = GUARDIAN_REACTION, "its guardian sends zero velocity and HOLD at once"
     else:
         daemon, daemon_how = unguarded, unguarded_how
     return AuditResult(dict(params), daemon, daemon_how, stop.latest, stop.how, {}, limit, firmware_limit)

@@ -18,7 +18,8 @@ Load and verify a bundle, connect to the autopilot over MAVLink as its companion
 computer, and run the meta-policy: each subtask's ONNX policy at the bundle's
 control rate (80 Hz), velocity commands out, safety checks on every tick.
 It arms or changes mode only with --arm / --set-mode, and moves the robot only
-while the vehicle reports GUIDED (ArduPilot) or OFFBOARD (PX4) and armed.
+while the vehicle reports GUIDED (ArduPilot) or OFFBOARD (PX4) and armed. A second small
+process, the guardian, sends zero velocity and HOLD should the daemon die without a word.
 Exit codes: 0 goal reached, 1 mission failed, 2 bad config, 3 fault,
 128+N stopped by signal N (SIGINT 130, SIGTERM 143)."""
 
