@@ -255,7 +255,7 @@ def bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_test_bundle(tmp_path_factory.mktemp("bundle") / "b", subtask_ids=["c0"])
 
 
-@pytest.mark.parametrize("ending", ["goal", "ctrl-c"])
+@pytest.mark.parametrize("ending", ["goal", "ctrl-c", "systemctl-stop"])
 def test_a_clean_end_or_ctrl_c_sends_nothing_beyond_on_finish(bundle: Path, ending: str) -> None:
     from tests.runtime.mavlink_peer import HOLD, AutopilotPeer
     from vcrl.core.frames import yaw_ned_from_enu
@@ -266,16 +266,18 @@ def test_a_clean_end_or_ctrl_c_sends_nothing_beyond_on_finish(bundle: Path, endi
              "--json-log", "--frame-offset=0,0,0", "--max-wait", "20", "--clock", "vehicle"],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
         )
-        if ending == "ctrl-c":
+        if ending != "goal":
             end = time.monotonic() + 60.0
             while time.monotonic() < end and not any(c.vx > 0.5 for c in peer.commands_since(0.0)):
                 time.sleep(0.01)
-            os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the daemon and its guardian alike
+            # A terminal's Ctrl-C, and systemd's stop under KillMode=control-group, reach both processes.
+            os.killpg(proc.pid, signal.SIGINT if ending == "ctrl-c" else signal.SIGTERM)
         out, err = proc.communicate(timeout=90)  # end of file: the guardian has exited too
         time.sleep(0.5)
         holds = [params for command, params in peer.requests if command == mavlink.MAV_CMD_DO_SET_MODE
                  and params[1] == HOLD]
-    assert proc.returncode == (0 if ending == "goal" else 128 + signal.SIGINT), err
+    expected = {"goal": 0, "ctrl-c": 128 + signal.SIGINT, "systemctl-stop": 128 + signal.SIGTERM}[ending]
+    assert proc.returncode == expected, err
     lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
     assert [n for n in lines if n.get("kind") == "on_finish"]
     assert len(holds) == 1, holds  # --on-finish hold's request, and no guardian's
