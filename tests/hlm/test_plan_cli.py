@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -198,10 +199,11 @@ def test_plan_from_a_run_uses_its_estimates_and_the_outcomes(tmp_path: Path) -> 
     sil = tmp_path / "sil.json"
     sil.write_text(json.dumps({"source": "sil", "subtasks": {"c2": {"successes": 0, "trials": 20}}}), encoding="utf-8")
     code, pooled = plan_json("--run", "bundles/warthog-run", "--outcomes", sil)
-    # c2 is now 100/120 = 0.83 pooled; the others stay at 1.0, so the plan asks c2 for the
-    # whole task's 0.95 and names it next to train.
+    # c2 is now 100/120 = 0.83 pooled; the others keep their run estimates, so the plan asks c2
+    # for what the task's 0.95 leaves after them and names it next to train.
     assert code == 0 and pooled["path"] == LEFT
-    assert pooled["required"]["c2"] == pytest.approx(0.95) and pooled["next_to_train"] == "c2"
+    others = math.prod(p for name, p in plan["required"].items() if name != "c2")
+    assert pooled["required"]["c2"] == pytest.approx(0.95 / others) and pooled["next_to_train"] == "c2"
 
 
 def test_plan_needs_exactly_one_source(tmp_path: Path) -> None:
