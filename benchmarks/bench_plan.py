@@ -6,12 +6,15 @@ the composability check and the HLM's state classes (both on the spatial index o
 regions), the exact search, its independent verification and the guarantee. Figures: wall
 and CPU seconds of the whole command (CPU is what the machine's load does not inflate),
 whether the answer is certified optimal, and the answer's path length. Goal (issue 18):
-an answer or a gap within the limit; 5,000 subtasks certified in under 10 s.
+an answer or a gap within the limit; 5,000 subtasks certified in under 10 s (wall, with the
+machine's 1-minute load average beside it: on a shared machine the wall clock counts the other
+processes too, which the CPU figure does not).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -42,6 +45,7 @@ def _plan(path: Path) -> dict[str, object]:
         "feasible": answer.get("feasible"),
         "path_length": len(answer.get("path", [])),
         "within_time_limit": wall <= TIME_LIMIT,
+        "certified_under_10s_wall": wall < 10.0 and "optimality not proven" not in out.stderr,
         "certified_under_10s_cpu": cpu < 10.0 and "optimality not proven" not in out.stderr,
     }
 
@@ -50,9 +54,10 @@ def run(quick: bool) -> dict[str, object]:
     from tests.hlm.missiongen import chain_mission, layered_mission
 
     sizes = (1000,) if quick else (1000, 5000)
-    figures: dict[str, object] = {}
+    figures: dict[str, object] = {"load_average_1min_before": round(os.getloadavg()[0], 2)}
     with tempfile.TemporaryDirectory(prefix="bench-plan-") as tmp:
         for n in sizes:
             figures[f"chain_{n}"] = _plan(chain_mission(Path(tmp) / f"chain-{n}.yaml", n))
             figures[f"layered_{n}"] = _plan(layered_mission(Path(tmp) / f"layered-{n}.yaml", n))
+    figures["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     return figures

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeGuard
 
 from vcrl.core.jsonio import brief
 from vcrl.hlm.errors import CompatibilityError, CompositionError
@@ -30,15 +30,23 @@ class Region(Protocol):
     def disjoint_from(self, other: Any) -> bool: ...
 
 
-@runtime_checkable
-class DiskHeadingRegion(Protocol):
-    """A disk of positions times a heading interval; only used to name witness poses in errors."""
+class DiskHeadingRegion(Region, Protocol):
+    """A region that is a disk of positions times a heading interval: witness poses in errors, the entry index."""
 
     cx: float
     cy: float
     radius: float
     heading: float
     half_width: float
+
+
+def is_disk(region: object) -> TypeGuard[DiskHeadingRegion]:
+    """What `isinstance` against a runtime-checkable `DiskHeadingRegion` tests (the attributes are there),
+    at a hundredth of its cost: typing's Protocol check took ~60 us a call, 3 s of a 5,000-subtask plan."""
+    return (
+        hasattr(region, "cx") and hasattr(region, "cy") and hasattr(region, "radius")
+        and hasattr(region, "heading") and hasattr(region, "half_width")
+    )
 
 
 @dataclass(frozen=True)
@@ -129,7 +137,7 @@ def overlap_witnesses(a: Region, b: Region) -> str:
 
     Each witness is checked with `contains`, so a message never shows a wrong pose.
     """
-    if not (isinstance(a, DiskHeadingRegion) and isinstance(b, DiskHeadingRegion)):
+    if not (is_disk(a) and is_disk(b)):
         return ""
     parts = []
     both = _common_pose(a, b)
@@ -166,14 +174,14 @@ class EntryIndex:
 
     def __init__(self, subtasks: Sequence[Subtask]) -> None:
         self._subtasks = list(subtasks)
-        disks = [s for s in self._subtasks if isinstance(s.entry, DiskHeadingRegion)]
-        self._always: list[int] = [k for k, s in enumerate(self._subtasks) if not isinstance(s.entry, DiskHeadingRegion)]
-        diameters = sorted(2.0 * float(s.entry.radius) for s in disks)  # type: ignore[attr-defined]
+        disks = [s.entry for s in self._subtasks if is_disk(s.entry)]
+        self._always: list[int] = [k for k, s in enumerate(self._subtasks) if not is_disk(s.entry)]
+        diameters = sorted(2.0 * float(entry.radius) for entry in disks)
         self._cell = diameters[len(diameters) // 2] if diameters else 1.0
         self._grid: dict[tuple[int, int], list[int]] = {}
         for k, subtask in enumerate(self._subtasks):
             entry = subtask.entry
-            if not isinstance(entry, DiskHeadingRegion):
+            if not is_disk(entry):
                 continue
             cells = self._cells(entry)
             if cells is None:
@@ -195,7 +203,7 @@ class EntryIndex:
 
     def near(self, region: Region) -> list[Subtask]:
         """The subtasks (in their order) whose entry may share a pose with `region`."""
-        if not isinstance(region, DiskHeadingRegion):
+        if not is_disk(region):
             return list(self._subtasks)
         cells = self._cells(region)
         if cells is None:

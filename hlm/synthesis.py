@@ -285,6 +285,7 @@ class _Graph:
         self.initial = self.index[hlm.initial]
         self.goal = self.index[hlm.goal]
         self.ids = [c.id for c in hlm.subtasks]
+        self.position = {subtask_id: k for k, subtask_id in enumerate(self.ids)}
         self.p_hat = np.array([c.p_hat for c in hlm.subtasks], dtype=np.float64)
         penalty = 1.0 + slack_penalty
         self.weights = np.array([penalty if c.exhausted else 1.0 for c in hlm.subtasks], dtype=np.float64)
@@ -346,7 +347,9 @@ def _distances(graph: _Graph, h_edges: FloatArray) -> FloatArray:
         first, tgt = graph.first, graph.tgt
         for state in order:
             a, b = int(first[state]), int(first[state + 1])
-            if a < b:
+            if b - a == 1:  # one way out (a chain's every state): no reduction to set up
+                d[:, state] = np.minimum(d[:, state], h_edges[:, a] + d[:, tgt[a]])
+            elif a < b:
                 best = np.min(h_edges[:, a:b] + d[:, tgt[a:b]], axis=1)
                 d[:, state] = np.minimum(d[:, state], best)
         return d
@@ -407,19 +410,27 @@ class _Search:
         """Incumbents: the shortest h-path for each lambda, when it is simple."""
         g = self.graph
         scores = self.h_edges + self.d[:, g.tgt]
-        # Per state, the best edge for every lambda at once.
-        best_edge: dict[int, list[int]] = {}
-        rows = np.arange(self.lams.size)
-        for state in g.sources_with_edges.tolist():
-            lo, hi = g.block(state)
-            picks = lo + np.argmin(scores[:, lo:hi], axis=1)
-            picks[~np.isfinite(scores[rows, picks])] = -1
-            best_edge[state] = picks.tolist()
+        # Per state, the best edge for every lambda at once: the first edge of its block scoring the
+        # block's minimum (np.argmin's pick), over all blocks in two reductions instead of a loop.
+        sources = g.sources_with_edges.tolist()
+        picks = np.full((self.lams.size, len(sources)), -1, dtype=np.intp)
+        if sources:
+            starts = g.first[g.sources_with_edges]
+            lowest = np.minimum.reduceat(scores, starts, axis=1)
+            block_of = np.repeat(np.arange(starts.size), np.diff(np.append(starts, g.src.size)))
+            at_lowest = (scores == lowest[:, block_of]) | np.isnan(scores)
+            edge_ids = np.broadcast_to(np.arange(g.src.size), scores.shape)
+            picks = np.minimum.reduceat(np.where(at_lowest, edge_ids, g.src.size), starts, axis=1)
+            picks[~np.isfinite(lowest)] = -1
+        column = {state: j for j, state in enumerate(sources)}
         targets = g.tgt.tolist()
-        for k in range(self.lams.size):
+        # Lambdas that pick the same edge everywhere walk the same path: each choice once, in lambda order.
+        _, first = np.unique(picks, axis=0, return_index=True)
+        for k in sorted(first.tolist()):
+            choice = picks[k].tolist()
             state, edges, seen = g.initial, [], {g.initial}
-            while state != g.goal and state in best_edge:
-                e = best_edge[state][k]
+            while state != g.goal and state in column:
+                e = choice[column[state]]
                 if e < 0 or targets[e] in seen:
                     break
                 edges.append(e)
@@ -591,7 +602,7 @@ def _edges_of(graph: _Graph, hlm: Hlm, path: Sequence[str]) -> tuple[int, ...]:
     edges = []
     state = hlm.initial
     for subtask_id in path:
-        k = graph.ids.index(subtask_id)
+        k = graph.position[subtask_id]
         lo, hi = graph.block(graph.index[state])
         edges.append(next(e for e in range(lo, hi) if int(graph.sub[e]) == k))
         state = hlm.subtask(subtask_id).target

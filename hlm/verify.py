@@ -3,8 +3,11 @@
 Shares no code with `hlm.synthesis`: it rebuilds the Markov chain a meta-policy induces on
 the HLM and solves its linear system (I - P_TT) x = b for the reach probabilities, after the
 usual model-checking precomputation of the states that cannot reach the goal (x = 0 there,
-which keeps the system nonsingular). A failed check raises `VerificationError`, never a
-silent answer.
+which keeps the system nonsingular). A meta-policy picks one subtask per state, so each row
+of the system has one off-diagonal entry, and the states that reach the goal form a tree
+into it: ordered as the precomputation finds them (goal outward), the system is triangular
+and is solved exactly by substitution, x_s = p_s x_next(s). A failed check raises
+`VerificationError`, never a silent answer.
 """
 
 from __future__ import annotations
@@ -12,11 +15,6 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
-
-import numpy as np
-import numpy.typing as npt
-import scipy.sparse
-import scipy.sparse.linalg
 
 from vcrl.hlm.errors import VerificationError
 from vcrl.hlm.model import Hlm
@@ -28,10 +26,6 @@ TOLERANCE = 1e-9
 """Slack allowed for rounding in every comparison."""
 BOUND_TOLERANCE = 1e-12
 """Rounding allowed on the box phat <= p <= 1."""
-DENSE_MAX = 64
-"""Largest system solved densely; beyond, sparse LU (threaded BLAS is slow on a busy machine)."""
-
-FloatArray = npt.NDArray[np.float64]
 
 
 def _fail(what: str) -> VerificationError:
@@ -59,44 +53,18 @@ def induced_reach(hlm: Hlm, meta_policy: Mapping[str, str], probabilities: Mappi
     for state, (subtask_id, target) in edges.items():
         if probabilities[subtask_id] > 0.0:
             into.setdefault(target, []).append(state)
-    positive = {hlm.goal}
-    frontier = [hlm.goal]
-    while frontier:
-        for state in into.get(frontier.pop(), ()):
-            if state not in positive:
-                positive.add(state)
-                frontier.append(state)
-    unknown = [s for s in hlm.states if s in positive and s != hlm.goal]
-    row = {s: i for i, s in enumerate(unknown)}
-    n = len(unknown)
-    b = np.zeros(n)
-    rows, cols, values = list(range(n)), list(range(n)), [1.0] * n
-    for state in unknown:
-        subtask_id, target = edges[state]
-        p = probabilities[subtask_id]
-        if target == hlm.goal:
-            b[row[state]] = p
-        else:
-            rows.append(row[state])
-            cols.append(row[target])
-            values.append(-p)
-    x = _solve(n, rows, cols, values, b)
     reach = dict.fromkeys(hlm.states, 0.0)
     reach[hlm.goal] = 1.0
-    for state in unknown:
-        reach[state] = float(x[row[state]])
+    # Each state is found from its one successor, which is solved already: back substitution.
+    solved, frontier = {hlm.goal}, [hlm.goal]
+    while frontier:
+        target = frontier.pop()
+        for state in into.get(target, ()):
+            if state not in solved:
+                solved.add(state)
+                reach[state] = probabilities[edges[state][0]] * reach[target]
+                frontier.append(state)
     return reach
-
-
-def _solve(n: int, rows: list[int], cols: list[int], values: list[float], b: FloatArray) -> FloatArray:
-    """Solve A x = b for A given by coordinates: dense LAPACK when small, sparse LU (SuperLU) else."""
-    if n <= DENSE_MAX:
-        a = np.zeros((n, n))
-        np.add.at(a, (rows, cols), values)
-        return np.asarray(np.linalg.solve(a, b), dtype=np.float64) if n else b
-    a_sparse = scipy.sparse.csc_matrix((values, (rows, cols)), shape=(n, n))
-    sparse: FloatArray = np.asarray(scipy.sparse.linalg.spsolve(a_sparse, b), dtype=np.float64)
-    return sparse
 
 
 def _follow(hlm: Hlm, meta_policy: Mapping[str, str]) -> list[str]:
