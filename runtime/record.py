@@ -288,7 +288,7 @@ class FlightRecorder:
                 closing = self._closing  # read before draining, so nothing queued before close is missed
                 # Hand the GIL back after each message: the 80 Hz loop waking up mid-burst
                 # then waits for one message's encoding (~20 us), not for the whole burst.
-                self._drain(state, yield_gil=True)
+                self._drain(state)
                 if closing:
                     break
                 if time.monotonic() >= state.next_flush:
@@ -306,22 +306,29 @@ class FlightRecorder:
         """Without a writer thread: write what is queued (and finish the bag) in the caller's thread."""
         state = self._state
         assert state is not None
+        batch = list(self._queue)
+        self._queue.clear()
+        done = sum(state.written.values())
         try:
-            self._drain(state, yield_gil=False)
-            if finish:
-                self._finish(state)
+            _write_batch(state, batch)
         except Exception as exc:  # as in the thread: the record stops, the caller goes on
+            self._dropped += len(batch) - (sum(state.written.values()) - done)  # what the batch did not write
             self._fail(state, exc)
+            return
+        if finish:
+            try:
+                self._finish(state)
+            except Exception as exc:
+                self._fail(state, exc)
 
-    def _drain(self, state: _WriteState, *, yield_gil: bool) -> None:
+    def _drain(self, state: _WriteState) -> None:
         while self._queue:
             message = self._queue.popleft()
             _write_message(state.writer, state.storage, state.connections[message.topic], message.stamp,
                            state.encode(message))
             state.written[message.topic] += 1
             state.pending += 1
-            if yield_gil:
-                time.sleep(0)
+            time.sleep(0)
 
     def _finish(self, state: _WriteState) -> None:
         writer, written = state.writer, state.written
@@ -396,6 +403,55 @@ def _write_message(writer: Writer, storage: McapWriter, connection: Any, stamp: 
     writer.max_timestamp = max(stamp, writer.max_timestamp)
 
 
+def _write_batch(state: _WriteState, messages: list[_Message]) -> None:
+    """`_write_message` for each message in turn, in one pass: the same bytes and bookkeeping.
+
+    Each MCAP record is packed whole (header and CDR together, `_Encoder.record`), a chunk's
+    records go to it in one write, and the times and counts are settled once per chunk.
+    Chunks close where the one-by-one writes close them (past 1 MiB), so the bag is byte
+    for byte the same (tests/runtime/test_record_encoding.py).
+    """
+    writer, storage, record = state.writer, state.storage, state.encode.record
+    ids = {topic: connection.id for topic, connection in state.connections.items()}
+    written = state.written
+    start = 0
+    while start < len(messages):
+        chunk = storage.chunk
+        index = chunk.msgs
+        before = {cid: len(index.get(cid, ())) for cid in ids.values()}  # get: no empty index entries
+        position = chunk.bio.tell()
+        parts = []
+        end = start
+        for message in messages[start:]:
+            cid = ids[message.topic]
+            data = record(cid, message)
+            index[cid].append((message.stamp, position))
+            position += len(data)
+            parts.append(data)
+            end += 1
+            if position > 2**20:
+                break
+        chunk.bio.write(b"".join(parts))
+        stamps = [m.stamp for m in messages[start:end]]
+        first, last = min(stamps), max(stamps)
+        storage.message_start_time = min(first, storage.message_start_time)
+        storage.message_end_time = max(last, storage.message_end_time)
+        chunk.message_start_time = min(first, chunk.message_start_time)
+        chunk.message_end_time = max(last, chunk.message_end_time)
+        writer.min_timestamp = min(first, writer.min_timestamp)
+        writer.max_timestamp = max(last, writer.max_timestamp)
+        for topic, cid in ids.items():
+            count = len(index.get(cid, ())) - before[cid]
+            if count:
+                storage.channel_stats[cid] += count
+                writer.counts[cid] += count
+                written[topic] += count
+        state.pending += end - start
+        if position > 2**20:
+            storage.close_chunk()
+        start = end
+
+
 def _flush_chunk(storage: McapWriter) -> None:
     """Close the MCAP chunk being built and push it to disk, so a kill keeps it."""
     if not storage.chunk.msgs:
@@ -403,6 +459,10 @@ def _flush_chunk(storage: McapWriter) -> None:
     storage.close_chunk()
     storage.bio.flush()
     os.fsync(storage.bio.fileno())
+
+
+_JSON = json.JSONEncoder(allow_nan=True, separators=(",", ":"), default=str)
+"""What `json.dumps(..., allow_nan=True, separators=(",", ":"), default=str)` builds anew at every call."""
 
 
 def _cdr_string(text: str) -> bytes:
@@ -428,8 +488,30 @@ class _Encoder:
     _ODOM = struct.Struct("<7d288x6d288x")
     _TWIST = struct.Struct("<6d")
 
+    _ODOM_LENGTH = len(_CDR_LE) + _STAMP.size + len(_FRAMES) + _ODOM.size
+    _ODOM_RECORD = struct.Struct(f"<BQHIQQ4siI{len(_FRAMES)}s7d288x6d288x")
+    """A whole MCAP Message record of /odom: `_MESSAGE_HEADER`, then the CDR above, in one pack."""
+    _TWIST_RECORD = struct.Struct("<BQHIQQ4s6d")
+
     def __init__(self, typestore: Typestore) -> None:
         del typestore  # the layouts are ROS 2's; the type store registers the same definitions in the bag
+
+    def record(self, cid: int, message: _Message) -> bytes:
+        """The MCAP Message record (header and data) of `message` on channel `cid`."""
+        topic, stamp = message.topic, message.stamp
+        if topic == ODOM_TOPIC:
+            x, y, psi, v, omega = message.payload
+            sec, nanosec = divmod(stamp, 1_000_000_000)
+            half = psi / 2.0
+            return self._ODOM_RECORD.pack(
+                0x05, 22 + self._ODOM_LENGTH, cid, 0, stamp, stamp, self._CDR_LE, sec, nanosec, self._FRAMES,
+                x, y, 0.0, 0.0, 0.0, math.sin(half), math.cos(half), v, 0.0, 0.0, 0.0, 0.0, omega,
+            )
+        if topic == CMD_TOPIC:
+            v, omega = message.payload
+            return self._TWIST_RECORD.pack(0x05, 22 + 52, cid, 0, stamp, stamp, self._CDR_LE, v, 0.0, 0.0, 0.0, 0.0, omega)
+        data = self(message)
+        return _MESSAGE_HEADER.pack(0x05, 22 + len(data), cid, 0, stamp, stamp) + data
 
     def __call__(self, message: _Message) -> bytes:
         if message.topic == ODOM_TOPIC:
@@ -444,8 +526,7 @@ class _Encoder:
             v, omega = message.payload
             return self._CDR_LE + self._TWIST.pack(v, 0.0, 0.0, 0.0, 0.0, omega)
         fields = {**message.payload, "stamp": message.stamp}
-        text = json.dumps(fields, allow_nan=True, separators=(",", ":"), default=str)
-        return self._CDR_LE + _cdr_string(text)
+        return self._CDR_LE + _cdr_string(_JSON.encode(fields))
 
 
 # --- reading -----------------------------------------------------------------------------------

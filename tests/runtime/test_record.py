@@ -45,11 +45,13 @@ def _write_ticks(recorder: FlightRecorder, n: int, obs: np.ndarray) -> None:
                                    "detail": f"tick {i}"})
 
 
-def test_roundtrip_every_tick_exactly(tmp_path: Path) -> None:
-    n = 400
+@pytest.mark.parametrize(("background", "n"), [(True, 400), (False, 3000)])
+def test_roundtrip_every_tick_exactly(tmp_path: Path, background: bool, n: int) -> None:
+    """With the writer thread, and written in the caller's thread a batch at a time (a replay's):
+    3,000 ticks are several batches and several chunks."""
     path = tmp_path / "flight"
     obs = np.zeros(8, dtype=np.float32)
-    with FlightRecorder(path) as recorder:
+    with FlightRecorder(path, queue_size=1 << 20, background=background) as recorder:
         _write_ticks(recorder, n, obs)
     summary = recorder.close()  # idempotent: the same summary again
     assert summary.dropped == 0 and summary.error is None
@@ -76,6 +78,22 @@ def test_roundtrip_every_tick_exactly(tmp_path: Path) -> None:
     assert record.dropped == 0
     # A complete record needs no recovery.
     assert recover(path).already_complete
+
+
+def test_a_failed_batch_stops_the_record_and_counts_what_it_did_not_write(tmp_path: Path) -> None:
+    class Unprintable:
+        def __str__(self) -> str:
+            raise RuntimeError("no text")
+
+    recorder = FlightRecorder(tmp_path / "flight", background=False).open()
+    for i in range(10):
+        recorder.command(T0 + i / 80.0, 0.5, 0.0)
+    recorder.diagnostics(T0 + 0.2, {"tick": 10, "value": Unprintable()})
+    recorder.command(T0 + 0.3, 0.5, 0.0)
+    summary = recorder.close()
+    assert summary.error is not None and "no text" in summary.error
+    assert sum(summary.written.values()) + summary.dropped == 12  # every message offered is accounted for
+    assert summary.path == tmp_path / "flight"  # left in place for recover()
 
 
 def test_a_record_named_x_mcap_is_one_mcap_file(tmp_path: Path) -> None:

@@ -90,3 +90,41 @@ def test_the_fast_message_write_makes_the_bag_rosbags_makes(tmp_path) -> None:
     (rosbags_mcap, rosbags_meta), (fast_mcap, fast_meta) = files
     assert len(fast_mcap) > 2**21 and fast_mcap == rosbags_mcap  # several chunks
     assert fast_meta == rosbags_meta
+
+
+def test_the_batch_write_makes_the_bag_rosbags_makes(tmp_path) -> None:
+    """A replay's recorder writes its queue a batch at a time: the bytes must not depend on it."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from vcrl.runtime.record import BAG_VERSION, EVENTS_TOPIC, TOPICS, _write_batch, _WriteState
+
+    encode = _Encoder(STORE)
+    messages = []
+    for i in range(2500):  # about 2.5 MiB: the batches cross chunk boundaries
+        stamp = 1_717_000_000_000_000_000 + i * 12_500_000
+        messages.append(_Message(ODOM_TOPIC, stamp, (i * 0.1, -i * 0.2, math.remainder(i * 0.01, math.tau), 1.5, -0.1)))
+        messages.append(_Message(CMD_TOPIC, stamp, (1.0 + i * 1e-3, -0.5)))
+        messages.append(_Message(DIAGNOSTICS_TOPIC, stamp, {"tick": i, "obs": [0.1 * i, math.nan], "state": "executing"}))
+        if i % 700 == 0:
+            messages.append(_Message(EVENTS_TOPIC, stamp - 5, {"from": None, "to": "executing", "detail": "é"}))
+    files = []
+    for name in ("rosbags", "batch"):
+        (tmp_path / name).mkdir()
+        writer = Writer(tmp_path / name / "bag", version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+        writer.open()
+        connections = {t: writer.add_connection(t, m, typestore=STORE) for t, m in TOPICS.items()}
+        if name == "batch":
+            state = _WriteState(writer, writer.storage, connections, encode, dict.fromkeys(TOPICS, 0))
+            for batch in (messages[:1], messages[1:1001], messages[1001:1001], messages[1001:]):
+                _write_batch(state, batch)
+            assert state.written == {t: sum(m.topic == t for m in messages) for t in TOPICS}
+            assert state.pending == len(messages)
+        else:
+            for message in messages:
+                writer.write(connections[message.topic], message.stamp, encode(message))
+        writer.close()
+        bag = tmp_path / name / "bag"
+        files.append(((bag / "bag.mcap").read_bytes(), (bag / "metadata.yaml").read_text()))
+    (rosbags_mcap, rosbags_meta), (batch_mcap, batch_meta) = files
+    assert len(batch_mcap) > 2**21 and batch_mcap == rosbags_mcap
+    assert batch_meta == rosbags_meta
