@@ -14,7 +14,8 @@ in one process, each repeated and the best taken:
 Figures are odometry messages per second; `ratio_*` is replay throughput over raw
 read throughput. Goal (issue 9): >= 20,000 odometry messages/s through the full path; issue 18:
 the same with the output record written, beside the run without it. The `cpu_*` figures are the
-same runs timed in this process's CPU time (a shared machine's wall clock counts other processes).
+same runs timed in this process's CPU time (a shared machine's wall clock counts other processes);
+the 1-minute load average before and after the run goes beside them.
 
 `memory`: peak RSS of `vcrl replay` in its own process on 600-message bags with a stray zero stamp,
 a 30-day gap and a 10-year jump, and on a bag of about 10 MB (goal: under 200 MB whatever the stamps).
@@ -22,6 +23,7 @@ a 30-day gap and a 10-year jump, and on a bag of about 10 MB (goal: under 200 MB
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -109,6 +111,7 @@ def _case(directory: Path, bundle: Any, rate_hz: float, repeats: int) -> dict[st
         "cpu_replay_with_record_msgs_per_s": messages / record_cpu_s,
         "cpu_record_over_replay": replay_cpu_s / record_cpu_s,
         "with_record_meets_20k_goal": messages / record_s >= 20_000,
+        "cpu_with_record_meets_20k_goal": messages / record_cpu_s >= 20_000,
     }
 
 
@@ -176,12 +179,15 @@ def run(quick: bool) -> dict[str, object]:
     from vcrl.runtime.bundle import load_bundle
 
     repeats = 1 if quick else 3
+    # The wall-clock figures depend on what else the machine runs: its load goes beside them.
+    figures: dict[str, object] = {"load_average_1min_before": round(os.getloadavg()[0], 2)}
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
         directory = Path(tmp)
         bundle_dir = make_test_bundle(directory / "bundle")
         bundle = load_bundle(bundle_dir)
-        figures: dict[str, object] = {"odom_80hz": _case(directory, bundle, 80.0, repeats)}
+        figures["odom_80hz"] = _case(directory, bundle, 80.0, repeats)
         figures["memory"] = _memory(directory, bundle_dir)
         if not quick:
             figures["odom_200hz"] = _case(directory, bundle, 200.0, repeats)
+    figures["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     return figures

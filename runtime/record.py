@@ -142,11 +142,14 @@ class FlightRecorder:
     """
 
     def __init__(
-        self, path: str | Path, queue_size: int = 4096, flush_interval: float = 1.0, *, background: bool = True
+        self, path: str | Path, queue_size: int = 4096, flush_interval: float = 1.0, *, background: bool = True,
+        clock_offset: float = 0.0,
     ) -> None:
         """`background=False` writes in the caller's thread, a batch at a time, with no writer thread:
         for a replay, which has no deadline to protect and where handing the GIL between two threads
-        (each hand-off a trip through the OS scheduler) cost more than the writing itself."""
+        (each hand-off a trip through the OS scheduler) cost more than the writing itself.
+        `clock_offset` (s) is added to every stamp passed in: a replay passes seconds from its bag's
+        first message and writes them on the bag's own clock."""
         if queue_size < 1:
             msg = f"FlightRecorder: queue_size: expected >= 1, got {queue_size}"
             raise ValueError(msg)
@@ -156,6 +159,7 @@ class FlightRecorder:
         self.queue_size = queue_size
         self.flush_interval = flush_interval
         self.background = background
+        self.clock_offset = clock_offset
         self._state: _WriteState | None = None
         # A deque with a length check: appending is one atomic operation, no lock on the loop's path.
         self._queue: collections.deque[_Message] = collections.deque()
@@ -197,21 +201,23 @@ class FlightRecorder:
 
     def odom(self, stamp: float, x: float, y: float, psi: float, v: float, omega: float) -> None:
         """A telemetry sample (site frame, psi CCW from east) received at `stamp` (s)."""
-        self._put(_Message(ODOM_TOPIC, _stamp_ns(stamp), (float(x), float(y), float(psi), float(v), float(omega))))
+        self._put(_Message(
+            ODOM_TOPIC, _stamp_ns(self.clock_offset + stamp), (float(x), float(y), float(psi), float(v), float(omega))
+        ))
 
     def command(self, stamp: float, v: float, omega: float) -> None:
         """The command sent at `stamp` (s)."""
-        self._put(_Message(CMD_TOPIC, _stamp_ns(stamp), (float(v), float(omega))))
+        self._put(_Message(CMD_TOPIC, _stamp_ns(self.clock_offset + stamp), (float(v), float(omega))))
 
     def event(self, stamp: float, event: Mapping[str, object]) -> None:
         """An event (fields as `EVENT_FIELDS`); `stamp` (s) becomes its bag time."""
-        self._put(_Message(EVENTS_TOPIC, _stamp_ns(stamp), _jsonable(event)))
+        self._put(_Message(EVENTS_TOPIC, _stamp_ns(self.clock_offset + stamp), _jsonable(event)))
 
     def diagnostics(self, stamp: float, values: Mapping[str, object]) -> None:
         """One tick's diagnostics (fields as `DIAGNOSTICS_FIELDS`); `stamp` (s) becomes its bag time."""
         payload = _jsonable(values)
         payload["record_dropped"] = self._dropped
-        self._put(_Message(DIAGNOSTICS_TOPIC, _stamp_ns(stamp), payload))
+        self._put(_Message(DIAGNOSTICS_TOPIC, _stamp_ns(self.clock_offset + stamp), payload))
 
     # --- lifecycle -------------------------------------------------------------------------
 

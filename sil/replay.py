@@ -52,7 +52,7 @@ from vcrl.core.observation import OBS_NAMES
 from vcrl.runtime.daemon import build_mission
 from vcrl.runtime.loop import ControlTick, TickRecorder, TickTimings
 from vcrl.runtime.mission import MissionConfig, MissionState, TickOutput
-from vcrl.runtime.record import DIAGNOSTICS_TOPIC, EVENTS_TOPIC, STRING_TYPE
+from vcrl.runtime.record import DIAGNOSTICS_TOPIC, EVENTS_TOPIC, STRING_TYPE, FlightRecorder
 from vcrl.runtime.safety import SafetyConfig, SafetyMonitor
 from vcrl.runtime.telemetry import Telemetry, VehicleStatus
 from vcrl.sil.assess import Poses, first_pose_alignment
@@ -720,29 +720,6 @@ def report(result: ReplayResult, bundle: Any) -> dict[str, Any]:
     }
 
 
-class _ShiftedRecorder:
-    """A `TickRecorder` that writes replay times (s from the bag's first message) as the bag's own times."""
-
-    def __init__(self, recorder: Any, origin: float) -> None:
-        self._recorder = recorder
-        self._origin = origin
-
-    def odom(self, stamp: float, x: float, y: float, psi: float, v: float, omega: float) -> None:
-        self._recorder.odom(self._origin + stamp, x, y, psi, v, omega)
-
-    def command(self, stamp: float, v: float, omega: float) -> None:
-        self._recorder.command(self._origin + stamp, v, omega)
-
-    def event(self, stamp: float, event: dict[str, object]) -> None:
-        self._recorder.event(self._origin + stamp, event)
-
-    def diagnostics(self, stamp: float, values: dict[str, object]) -> None:
-        self._recorder.diagnostics(self._origin + stamp, values)
-
-    def close(self) -> Any:
-        return self._recorder.close()
-
-
 def replay_record_path(out: str | Path) -> Path:
     """Where `--out` writes, by its suffix (and `open_bag` reads every one of them back).
 
@@ -764,23 +741,19 @@ def replay_record_path(out: str | Path) -> Path:
     return out
 
 
-def open_replay_record(out: str | Path, inp: ReplayInput, bundle: Any) -> _ShiftedRecorder:
+def open_replay_record(out: str | Path, inp: ReplayInput, bundle: Any) -> FlightRecorder:
     """A runtime `FlightRecorder` for the replay's output (`replay_record_path`), stamped on the input bag's clock.
 
     The replay's output is a flight record like the daemon's: /odom (the odometry the
     runtime used, in the site frame), /cmd_vel, /vcrl/events, /vcrl/diagnostics.
     """
-    from vcrl.runtime.record import FlightRecorder
-
     final = replay_record_path(out)
     # Replays run far faster than real time: written in this thread, a batch at a time (no drops).
     # The recorder applies the naming rule (runtime.record.staging_directory): X.mcap is one file.
-    recorder = FlightRecorder(final, queue_size=1 << 22, background=False)
+    recorder = FlightRecorder(final, queue_size=1 << 22, background=False, clock_offset=inp.origin_ns / 1e9)
     recorder.open()
-    origin = inp.origin_ns / 1e9
-    shifted = _ShiftedRecorder(recorder, origin)
     # Provenance, in the shape of the daemon's notices (no from/to state).
     notice = {"from": None, "to": None, "subtask": None}
-    shifted.event(0.0, {**notice, "reason": "replay", "detail": f"replay of {inp.source} ({inp.odom_topic}, clock {inp.clock})"})
-    shifted.event(0.0, {**notice, "reason": BUNDLE_NOTICE, "detail": f"{bundle.source} manifest sha256 {bundle_digest(bundle)}"})
-    return shifted
+    recorder.event(0.0, {**notice, "reason": "replay", "detail": f"replay of {inp.source} ({inp.odom_topic}, clock {inp.clock})"})
+    recorder.event(0.0, {**notice, "reason": BUNDLE_NOTICE, "detail": f"{bundle.source} manifest sha256 {bundle_digest(bundle)}"})
+    return recorder
