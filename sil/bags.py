@@ -11,6 +11,11 @@ An MCAP file cut short (no footer and summary, as after a kill) cannot be opened
 rosbags; it is salvaged here record by record up to the last complete chunk, with a
 warning, so a flight record that ended abruptly still replays up to where it ends.
 
+A complete single-file MCAP bag of up to `FAST_MCAP_MAX_BYTES` is read in one pass from
+memory with `runtime.mcapio` (rosbags still opens it, for its topics and types), in the order
+rosbags reads it; Odometry is decoded for all messages at once with numpy when they share one
+layout.
+
 Messages come out as columnar tracks (`OdometryTrack`, `CommandTrack`) in bag order
 with both clocks kept: the header stamp and the log (receive) time, in integer ns.
 Every failure of the bag libraries is reported as one `BagError` naming the file
@@ -155,28 +160,62 @@ class OdometryLayout:
     def __init__(self, ros1: bool) -> None:
         self.ros1 = ros1
 
-    def decode(self, raw: bytes) -> tuple[int, float, float, float, float, float, float, float, float] | None:
-        """(stamp ns, x, y, qx, qy, qz, qw, v, omega), or None when the bytes do not fit the layout."""
+    def _offsets(self, raw: bytes) -> tuple[int, int] | None:
+        """(offset of child_frame_id's length, offset of the first double), or None when the bytes do not fit."""
         try:
             if self.ros1:
-                _, sec, nanosec, frame = struct.unpack_from("<IIII", raw, 0)
+                (frame,) = struct.unpack_from("<I", raw, 12)
                 (child,) = struct.unpack_from("<I", raw, 16 + frame)
-                at = 20 + frame + child
-            else:
-                if raw[:2] != b"\x00\x01":  # CDR little-endian
-                    return None
-                sec, nanosec, frame = struct.unpack_from("<iII", raw, 4)
-                at = 4 + ((12 + frame + 3) & ~3)
-                (child,) = struct.unpack_from("<I", raw, at)
-                at = 4 + ((at - 4 + 4 + child + 7) & ~7)
+                return 16 + frame, 20 + frame + child
+            if raw[:2] != b"\x00\x01":  # CDR little-endian
+                return None
+            (frame,) = struct.unpack_from("<I", raw, 12)
+            child_at = 4 + ((12 + frame + 3) & ~3)
+            (child,) = struct.unpack_from("<I", raw, child_at)
+            return child_at, 4 + ((child_at - 4 + 4 + child + 7) & ~7)
         except struct.error:
             return None
-        if len(raw) != at + _POSE_AND_TWIST:
+
+    def decode(self, raw: bytes) -> tuple[int, float, float, float, float, float, float, float, float] | None:
+        """(stamp ns, x, y, qx, qy, qz, qw, v, omega), or None when the bytes do not fit the layout."""
+        offsets = self._offsets(raw)
+        if offsets is None or len(raw) != offsets[1] + _POSE_AND_TWIST:
             return None
+        at = offsets[1]
+        sec, nanosec = struct.unpack_from("<II" if self.ros1 else "<iI", raw, 4)
         x, y, _, qx, qy, qz, qw = struct.unpack_from("<7d", raw, at)
         (v,) = struct.unpack_from("<d", raw, at + _TWIST_LINEAR_X)
         (omega,) = struct.unpack_from("<d", raw, at + _TWIST_ANGULAR_Z)
         return sec * 1_000_000_000 + nanosec, x, y, qx, qy, qz, qw, v, omega
+
+    def decode_all(self, raws: Sequence[bytes]) -> tuple[I64, F64] | None:
+        """`decode` of every message at once: (stamps ns, rows of x, y, qx, qy, qz, qw, v, omega).
+
+        Done with numpy over the joined bytes when every message has the first one's length and
+        both frame-id lengths (so each field sits at the same offset in all of them; the same
+        bytes give the same numbers); else None, and they are decoded one by one.
+        """
+        offsets = self._offsets(raws[0]) if raws else None
+        size = len(raws[0]) if raws else 0
+        if offsets is None or size != offsets[1] + _POSE_AND_TWIST or any(len(raw) != size for raw in raws):
+            return None
+        child_at, at = offsets
+        rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
+        same = (rows[:, 12:16] == rows[0, 12:16]).all() and (rows[:, child_at : child_at + 4] == rows[0, child_at : child_at + 4]).all()
+        if not self.ros1:
+            same = same and bool((rows[:, :2] == np.frombuffer(b"\x00\x01", dtype=np.uint8)).all())
+        if not same:
+            return None
+
+        def column(offset: int, width: int, dtype: str) -> npt.NDArray[Any]:
+            return np.ascontiguousarray(rows[:, offset : offset + width]).view(dtype)
+
+        sec = column(4, 4, "<u4" if self.ros1 else "<i4")[:, 0].astype(np.int64)
+        stamps = sec * 1_000_000_000 + column(8, 4, "<u4")[:, 0].astype(np.int64)
+        pose = column(at, 56, "<f8")  # x, y, z, qx, qy, qz, qw
+        v = column(at + _TWIST_LINEAR_X, 8, "<f8")
+        omega = column(at + _TWIST_ANGULAR_Z, 8, "<f8")
+        return stamps, np.column_stack([pose[:, 0], pose[:, 1], pose[:, 3:7], v, omega]).astype(np.float64)
 
 
 OdometryLayout.CDR = OdometryLayout(ros1=False)
@@ -321,36 +360,34 @@ class Bag:
         """
         self.require_topic(topic, (ODOMETRY,), "topic")
         layout = OdometryLayout.ROS1 if self._storage.ros1 else OdometryLayout.CDR
-        header_ns: list[int] = []
-        log_ns: list[int] = []
-        rows: list[tuple[float, ...]] = []
-        frame_id = child_frame_id = ""
-        fast = True
-        for log, raw in self._raw(topic):
-            row = layout.decode(raw) if fast else None
-            if not header_ns:
-                msg = self._deserialize(topic, raw)
-                frame_id, child_frame_id = self._field(
-                    topic, msg, lambda m: (str(m.header.frame_id), str(m.child_frame_id)))
-                full = self._field(topic, msg, _odometry_fields)
-                if row != full:
-                    fast, row = False, full
-            if row is None:
-                row = self._field(topic, self._deserialize(topic, raw), _odometry_fields)
-            header_ns.append(int(row[0]))
-            log_ns.append(log)
-            rows.append(row[1:])
-        if not rows:
+        messages = list(self._raw(topic))
+        if not messages:
             msg = f"{self.path}: topic {topic}: has no messages"
             raise BagError(msg)
-        data = np.asarray(rows, dtype=np.float64)
+        first = self._deserialize(topic, messages[0][1])
+        frame_id, child_frame_id = self._field(topic, first, lambda m: (str(m.header.frame_id), str(m.child_frame_id)))
+        full = self._field(topic, first, _odometry_fields)
+        fast = layout.decode(messages[0][1]) == full
+        decoded = layout.decode_all([raw for _, raw in messages]) if fast else None
+        if decoded is not None:
+            stamps, data = decoded
+        else:
+            header_ns: list[int] = [int(full[0])]
+            rows: list[tuple[float, ...]] = [full[1:]]
+            for _, raw in messages[1:]:
+                row = layout.decode(raw) if fast else None
+                if row is None:
+                    row = self._field(topic, self._deserialize(topic, raw), _odometry_fields)
+                header_ns.append(int(row[0]))
+                rows.append(row[1:])
+            stamps, data = np.asarray(header_ns, dtype=np.int64), np.asarray(rows, dtype=np.float64)
         psi = [yaw_of_quaternion(qx, qy, qz, qw) for qx, qy, qz, qw in data[:, 2:6].tolist()]
         return OdometryTrack(
             topic=topic,
             frame_id=frame_id,
             child_frame_id=child_frame_id,
-            header_ns=np.asarray(header_ns, dtype=np.int64),
-            log_ns=np.asarray(log_ns, dtype=np.int64),
+            header_ns=stamps,
+            log_ns=np.asarray([log for log, _ in messages], dtype=np.int64),
             x=data[:, 0].copy(),
             y=data[:, 1].copy(),
             psi=np.asarray(psi, dtype=np.float64),
@@ -471,6 +508,10 @@ def _default_typestore(bag_format: BagFormat, distro: str | None) -> Any:
     return get_typestore(store if store is not None else Stores.ROS2_HUMBLE)
 
 
+FAST_MCAP_MAX_BYTES = 64 << 20
+"""A complete single-file MCAP bag up to this size is read in one pass from memory (`_RosbagsStorage.raw`)."""
+
+
 class _RosbagsStorage(_Storage):
     def __init__(self, path: Path, bag_format: BagFormat, distro: str | None) -> None:
         from rosbags.highlevel import AnyReader
@@ -482,11 +523,48 @@ class _RosbagsStorage(_Storage):
         self.topics = {
             name: Topic(name, info.msgtype or "", info.msgcount) for name, info in self._reader.topics.items()
         }
+        files = _storage_files(path) if path.is_dir() else [path]
+        one_mcap = bag_format == "ros2-mcap" and len(files) == 1 and files[0].stat().st_size <= FAST_MCAP_MAX_BYTES
+        self._mcap: Path | None = files[0] if one_mcap else None
+        self._scan: mcapio.Scan | None = None
 
     def raw(self, topics: Sequence[str]) -> Iterator[tuple[str, int, bytes]]:
+        fast = self._scanned(topics)
+        if fast is not None:
+            yield from fast
+            return
         connections = [c for c in self._reader.connections if c.topic in topics]
         for connection, log_ns, raw in self._reader.messages(connections=connections):
             yield connection.topic, log_ns, raw
+
+    def _scanned(self, topics: Sequence[str]) -> list[tuple[str, int, bytes]] | None:
+        """The topics' messages of a small single-file MCAP bag, read with `runtime.mcapio` (a few
+        times faster than rosbags' reader, message by message through BytesIO); None to use rosbags.
+
+        The order is rosbags': stable by log time over the file's order (it sorts each chunk
+        and merges the chunks, earlier chunk first on a tie). Only a file whose data section
+        reads to its end, and whose messages per topic are as many as the bag's summary
+        says, is read this way; anything else goes to rosbags, which reports it.
+        """
+        if self._mcap is None:
+            return None
+        if self._scan is None:
+            from rosbags.rosbag2.storage_mcap import decompress
+
+            found = mcapio.scan(memoryview(self._mcap.read_bytes()), decompress=decompress)
+            if not found.complete or found.stopped is not None:
+                self._mcap = None
+                return None
+            self._scan = found
+        channels = {cid: topic for cid, (topic, _, _) in self._scan.channels.items() if topic in topics}
+        selected = [(channels[cid], log_ns, raw) for cid, log_ns, raw in self._scan.messages if cid in channels]
+        counts = dict.fromkeys(channels.values(), 0)
+        for topic, _, _ in selected:
+            counts[topic] += 1
+        if any(topic not in self.topics or self.topics[topic].count != n for topic, n in counts.items()):
+            return None
+        selected.sort(key=lambda m: m[1])
+        return selected
 
     def deserialize(self, topic: str, raw: bytes) -> Any:
         msgtype = self.topics[topic].msgtype

@@ -17,6 +17,7 @@ from tests.sil.bagfactory import (
     EPOCH_NS,
     FORMATS,
     arc,
+    odometry_message,
     odometry_stream,
     string_stream,
     twist_stream,
@@ -24,6 +25,8 @@ from tests.sil.bagfactory import (
     write_bag,
 )
 from vcrl.sil.bags import BagError, OdometryLayout, _odometry_fields, open_bag, yaw_of_quaternion
+
+ODOM_TYPE = "nav_msgs/msg/Odometry"
 
 
 @pytest.mark.parametrize("fmt", FORMATS)
@@ -317,3 +320,55 @@ def test_fast_odometry_decoding_matches_rosbags(tmp_path: Path, fmt: str, frame_
     # Bytes of another layout are refused, not misread.
     assert layout.decode(raws[0][:-8]) is None
     assert layout.decode(raws[0] + bytes(8)) is None
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2-mcap"])
+def test_decode_all_is_decode_of_each_message(fmt: str) -> None:
+    store = typestore_of(fmt)
+    serialize = store.serialize_ros1 if fmt == "ros1" else store.serialize_cdr
+    values = [(EPOCH_NS + i * 12_345_679, i * 0.1, -3.0 * i, math.remainder(0.7 * i, 2 * math.pi), 1.5, -0.25)
+              for i in range(50)]
+    values += [(0, math.nan, math.inf, 0.0, -math.inf, 1e308), (2**31 * 10**9 - 1, -0.0, 5e-324, 3.0, 0.0, 0.0)]
+    raws = [bytes(serialize(odometry_message(store, fmt, *v, frame_id="map" if i % 2 else "odo"), ODOM_TYPE))
+            for i, v in enumerate(values)]  # frame ids of one length, different bytes: one layout
+    layout = OdometryLayout.ROS1 if fmt == "ros1" else OdometryLayout.CDR
+    decoded = layout.decode_all(raws)
+    assert decoded is not None
+    stamps, rows = decoded
+    one_by_one = [layout.decode(raw) for raw in raws]
+    assert stamps.tolist() == [row[0] for row in one_by_one if row is not None]
+    assert rows.tobytes() == np.array([row[1:] for row in one_by_one if row is not None]).tobytes()  # bit for bit
+    longer = bytes(serialize(odometry_message(store, fmt, *values[0], frame_id="odom"), ODOM_TYPE))
+    assert layout.decode_all([*raws, longer]) is None  # another layout: decoded one by one instead
+    if fmt != "ros1":
+        assert layout.decode_all([raws[0], b"\x01\x00" + raws[1][2:]]) is None  # big-endian CDR
+
+
+def test_a_small_mcap_is_read_in_the_order_rosbags_reads_it(tmp_path: Path) -> None:
+    """Three topics, ties across them, stamps out of file order, several chunks: one pass from memory
+    gives what rosbags' reader gives."""
+    store = typestore_of("ros2-mcap")
+    twist = store.types["geometry_msgs/msg/Twist"]
+    vector = store.types["geometry_msgs/msg/Vector3"]
+    string = store.types["std_msgs/msg/String"]
+    path = tmp_path / "mixed"
+    with Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        odom = writer.add_connection("/odom", ODOM_TYPE, typestore=store)
+        cmd = writer.add_connection("/cmd_vel", "geometry_msgs/msg/Twist", typestore=store)
+        text = writer.add_connection("/notes", "std_msgs/msg/String", typestore=store)
+        for i in range(3000):  # about 2.5 MB: three chunks
+            ns = EPOCH_NS + (i if i % 7 else i - 40) * 10_000_000
+            writer.write(odom, ns, store.serialize_cdr(odometry_message(store, "ros2-mcap", ns, i, 0.0, 0.0, 1.0, 0.0),
+                                                       ODOM_TYPE))
+            writer.write(cmd, ns, store.serialize_cdr(twist(linear=vector(x=i, y=0.0, z=0.0),
+                                                            angular=vector(x=0.0, y=0.0, z=0.0)), "geometry_msgs/msg/Twist"))
+            if i % 100 == 0:
+                writer.write(text, ns - 5, store.serialize_cdr(string(data=f"note {i}"), "std_msgs/msg/String"))
+    with open_bag(path) as bag:
+        storage = bag._storage
+        topics = ["/odom", "/cmd_vel", "/notes"]
+        fast = list(storage.raw(topics))
+        assert storage._scan is not None  # read in one pass
+        storage._mcap = None  # now through rosbags
+        assert list(storage.raw(topics)) == fast
+        assert [n for _, n, _ in fast] == sorted(n for _, n, _ in fast) and len(fast) == 6030
