@@ -21,9 +21,9 @@ PAPER_STEPS_PER_SUBTASK = 1_000_000
 
 
 def _scenario(mission: str, out: Path, quick: bool, reuse: Path | None = None) -> dict[str, Any]:
+    from vcrl.core.executor import available_cores
     from vcrl.core.rundir import RunDir
     from vcrl.training.errors import NoReliablePlan
-    from vcrl.training.executor import available_cores
     from vcrl.training.loop import TrainConfig, run_training
 
     config = TrainConfig(

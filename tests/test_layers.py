@@ -38,6 +38,12 @@ THIRD_PARTY_ALLOWED = {
 FORBIDDEN_HEAVY = {
     "runtime": HEAVY - {"rosbags"},  # the flight record may use rosbags
 }
+MODULE_ALLOWED = {
+    # The executor seam's Ray backend, the one module that may import Ray (lazily, inside its functions).
+    "core/executor_ray.py": {"ray"},
+}
+"""Third-party tops one module may import beyond its layer's list."""
+RAY_BACKEND = "core/executor_ray.py"
 STDLIB = set(sys.stdlib_module_names)
 
 
@@ -136,7 +142,7 @@ def test_third_party_imports_stay_in_their_layer() -> None:
             if top in STDLIB or top in ("vcrl", "__future__"):
                 continue
             allowed = THIRD_PARTY_ALLOWED.get(package)
-            if allowed is not None and top not in allowed:
+            if allowed is not None and top not in allowed | MODULE_ALLOWED.get(module, set()):
                 bad.append(f"{module}:{line}: {package}/ may not import {name} (only {sorted(allowed)})")
             if top in FORBIDDEN_HEAVY.get(package, set()):
                 bad.append(f"{module}:{line}: the daemon may not import {name}")
@@ -154,3 +160,50 @@ def test_nothing_generic_is_importable_at_the_top_level(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stderr
     importable = [name for name, found in __import__("json").loads(out.stdout).items() if found]
     assert importable == [], f"top-level modules installed: {importable} (site-packages {sysconfig.get_path('purelib')})"
+
+
+def test_ray_is_imported_by_its_executor_backend_alone_and_only_lazily() -> None:
+    bad = []
+    for module, imports in _graph().items():
+        for _, line, name, top_level in imports:
+            if name.split(".")[0] != "ray":
+                continue
+            if module != RAY_BACKEND:
+                bad.append(f"{module}:{line}: import {name} (only {RAY_BACKEND} may import ray)")
+            elif top_level:
+                bad.append(f"{module}:{line}: import {name} at module level (import it where it is used)")
+    assert bad == [], "\n".join(bad)
+
+
+def _targets(path: Path) -> set[str]:
+    """The modules a file's imports may load: `from a.b import c` may be the module a.b.c."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            found.add(node.module)
+            found.update(f"{node.module}.{alias.name}" for alias in node.names)
+    return found
+
+
+def _closure(start: list[str]) -> set[str]:
+    """Every vcrl module file reachable from `start` through imports, lazy ones included."""
+    files = {str(path.relative_to(ROOT)) for package in PACKAGES for path in (ROOT / package).rglob("*.py")}
+    module_of = {f"vcrl.{name[:-3].replace('/', '.')}".removesuffix(".__init__"): name for name in files}
+    seen: set[str] = set()
+    todo = list(start)
+    while todo:
+        name = todo.pop()
+        if name not in seen:
+            seen.add(name)
+            todo += [module_of[t] for t in _targets(ROOT / name) if t in module_of]
+    return seen
+
+
+def test_the_daemon_never_reaches_the_executor_seam() -> None:
+    """Nothing the daemon imports (runtime/ and what it pulls from core/), even lazily, leads to the executor or Ray."""
+    reached = _closure([name for name in _graph() if name.startswith("runtime/")])
+    assert "runtime/daemon.py" in reached and "core/errors.py" in reached  # the walk does follow imports
+    assert not {"core/executor.py", RAY_BACKEND} & reached, sorted(reached)

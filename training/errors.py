@@ -13,9 +13,3 @@ class NoReliablePlan(TrainingError):
     """The loop ran out of options: no meta-policy can reach the task's threshold."""
 
     exit_code = EXIT_JOB_FAILED
-
-
-class WorkerLost(TrainingError):
-    """A job's workers died under it every time it was tried (killed, node lost, out of memory)."""
-
-    exit_code = EXIT_JOB_FAILED

@@ -139,7 +139,7 @@ def estimate_model(
 
 @dataclass(frozen=True)
 class EstimateJob:
-    """A picklable estimation job for `training.executor`."""
+    """A picklable estimation job for `vcrl.core.executor`."""
 
     mission_path: str
     model_path: str

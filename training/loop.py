@@ -44,11 +44,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from vcrl.core.errors import OptionError
+from vcrl.core.executor import WorkerFailure, worker_failures
 from vcrl.core.jsonio import file_sha256, write_json_atomic
 from vcrl.core.mission import MissionFile
 from vcrl.core.rundir import EstimateRecord, Job, LoopState, ReuseRecord, RunDir, ScheduleEntry, SubtaskState
 from vcrl.training.errors import NoReliablePlan, TrainingError
-from vcrl.training.executor import WorkerFailure, worker_failures
 
 if TYPE_CHECKING:  # the planner (and its solver stack) loads only when the loop plans
     from vcrl.hlm.model import Hlm
@@ -327,7 +327,7 @@ class TrainingLoop:
         self.outcomes = self._load_outcomes(config.outcomes)
         self._executor: Executor | None = None
         self._channel: Any = None
-        self._manager: Any = None
+        self._close_channel: Callable[[], None] | None = None
         self._session_started = time.monotonic()
         self._wall_before = 0.0
 
@@ -404,31 +404,22 @@ class TrainingLoop:
 
     def _executor_ready(self) -> Executor:
         if self._executor is None:
-            from vcrl.training.executor import make_executor
+            from vcrl.core.executor import make_executor, open_channel
+            from vcrl.training.workers import torch_worker
 
-            self._executor = make_executor(self.config.executor, self.config.workers, self.config.ray_address)
+            self._executor = make_executor(self.config.executor, self.config.workers, self.config.ray_address,
+                                           torch_worker())
             if self.progress.wants_job_progress:
-                if self.config.executor == "serial":
-                    self._channel = queue.Queue()
-                elif self.config.executor == "ray":
-                    from ray.util.queue import Queue
-
-                    # An actor that holds no CPU: the job slots stay the jobs'.
-                    self._channel = Queue(actor_options={"num_cpus": 0})
-                else:
-                    import multiprocessing
-
-                    self._manager = multiprocessing.get_context("spawn").Manager()
-                    self._channel = self._manager.Queue()
+                self._channel, self._close_channel = open_channel(self._executor)
         return self._executor
 
     def _shutdown(self) -> None:
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None
-        if self._manager is not None:
-            self._manager.shutdown()
-            self._manager = None
+        if self._close_channel is not None:
+            self._close_channel()
+            self._close_channel = None
 
     # one iteration -----------------------------------------------------------------------
 

@@ -266,7 +266,7 @@ def _card(
 
 @dataclass(frozen=True)
 class TrainJob:
-    """A picklable training job for `training.executor`: `train(...)` on the mission file at `mission_path`."""
+    """A picklable training job for `vcrl.core.executor`: `train(...)` on the mission file at `mission_path`."""
 
     mission_path: str
     subtask: str

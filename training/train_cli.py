@@ -157,18 +157,12 @@ class TerminalProgress:
 
 
 def handle(args: argparse.Namespace) -> int:
+    from vcrl.core.executor import parse_ray_address, require_ray
     from vcrl.training.loop import Silent, TrainConfig, run_training
-    from vcrl.training.ray_executor import parse_ray_address
 
     ray_address = parse_ray_address(args.ray_address)
     if args.executor == "ray":
-        from importlib.util import find_spec
-
-        from vcrl.training.errors import TrainingError
-
-        if find_spec("ray") is None:
-            msg = "--executor ray: Ray is not installed (pip install 'vcrl[cluster]')"
-            raise TrainingError(msg)
+        require_ray()
     config = TrainConfig(
         mission=args.mission,
         out=args.out,

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from vcrl.core.executor import SerialExecutor, run_all
 from vcrl.core.mission import MissionFile, Pose
 from vcrl.training.estimate import (
     EstimateJob,
@@ -16,7 +17,6 @@ from vcrl.training.estimate import (
     evaluation_rates,
     run_estimate_job,
 )
-from vcrl.training.executor import SerialExecutor, run_all
 from vcrl.training.ppo import PpoSettings, train
 
 

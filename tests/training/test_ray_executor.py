@@ -1,14 +1,13 @@
-"""The Ray backend against a real Ray: a head node started here (`ray start --head` on 127.0.0.1), no mock.
+"""Training on Ray against a real Ray: the session's head node (`ray start --head` on 127.0.0.1), no mock.
 
-The executor mechanics (completion order, the cap on tasks in flight, one declared CPU and
-one torch thread per task, a killed worker recorded and retried, a job's own error not),
-then the loop: a fork-mission run on Ray gives the same models, estimates and plan as the
-serial reference, and so does a run whose driver was SIGKILLed half-way and rerun.
+A training task declares one CPU and runs one torch thread in the reproducible environment;
+a fork-mission run on Ray gives the same models, estimates and plan as the serial reference,
+and so does a run whose driver was SIGKILLed half-way and rerun. The executor's own mechanics
+are tested in tests/core/test_executor_ray.py.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import signal
@@ -16,79 +15,36 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from importlib.util import find_spec
 from pathlib import Path
 
 import pytest
 
+from vcrl.core.executor_ray import RayExecutor
 from vcrl.core.rundir import Job, RunDir
 from vcrl.training import REPRODUCIBLE_ENV
-from vcrl.training.errors import TrainingError, WorkerLost
-from vcrl.training.executor import make_executor, run_completed
 from vcrl.training.loop import Silent, TrainConfig, run_training
-from vcrl.training.ray_executor import RayExecutor, parse_ray_address
+from vcrl.training.workers import torch_worker
 
 from .fingerprint import fingerprint
 from .forkmission import write_fork
-from .raycluster import ray_head
 
 ROOT = Path(__file__).resolve().parents[2]
 
-# Ray is not imported here: it reads its token settings when first imported, after `head` has set them.
-pytestmark = pytest.mark.skipif(
-    find_spec("ray") is None, reason="the Ray tests need the cluster extra (pip install 'vcrl[cluster]')"
-)
+# Ray is not imported here: it reads its token settings when first imported, after `ray_cluster` set them.
 
 
 @pytest.fixture(scope="module")
-def head() -> Iterator[str]:
-    """The cluster's address; this process holds its token while the module runs (drivers read it from the environment)."""
-    with ray_head(num_cpus=2) as (address, env):
-        saved = {k: os.environ.get(k) for k in env}
-        os.environ.update(env)
-        try:
-            yield address
-        finally:
-            for key, value in saved.items():
-                if value is None:
-                    os.environ.pop(key, None)
-                else:
-                    os.environ[key] = value
+def head(ray_cluster: str) -> str:
+    return ray_cluster
 
 
 @pytest.fixture(scope="module")
 def executor(head: str) -> Iterator[RayExecutor]:
-    ex = RayExecutor(head, max_pending=2).setup()
+    ex = RayExecutor(head, max_pending=2, setup=torch_worker()).setup()
     try:
         yield ex
     finally:
         ex.shutdown()
-
-
-# --- jobs (top level: Ray ships them by reference) ----------------------------------------------
-
-
-def _wait_for(path: str) -> str:
-    deadline = time.monotonic() + 120
-    while not os.path.exists(path):
-        if time.monotonic() > deadline:
-            raise TimeoutError(path)
-        time.sleep(0.05)
-    return "slow"
-
-
-def _quick(_: str) -> str:
-    return "quick"
-
-
-def _gated_or_quick(job: str) -> str:
-    return _wait_for(job) if job.endswith("gate") else _quick(job)
-
-
-def _interval(path: str) -> tuple[float, float]:
-    start = time.time()
-    time.sleep(0.5)
-    return start, time.time()
 
 
 def _facts(_: int) -> dict[str, object]:
@@ -97,109 +53,17 @@ def _facts(_: int) -> dict[str, object]:
 
     return {
         "threads": torch.get_num_threads(),
+        "interop": torch.get_num_interop_threads(),
         "resources": ray.get_runtime_context().get_assigned_resources(),
         "env": {k: os.environ.get(k) for k in (*REPRODUCIBLE_ENV, "OMP_NUM_THREADS")},
-        "pid": os.getpid(),
     }
 
 
-def _die_once(marker: str) -> int:
-    """SIGKILL this worker on the first attempt (as an OOM killer or a lost node would), succeed on the next."""
-    if not os.path.exists(marker):
-        Path(marker).write_text("attempted", encoding="utf-8")
-        os.kill(os.getpid(), signal.SIGKILL)
-    return os.getpid()
-
-
-def _die_always(_: str) -> int:
-    os.kill(os.getpid(), signal.SIGKILL)
-    return 0
-
-
-def _refuse(text: str) -> None:
-    raise TrainingError(text)
-
-
-# --- the executor ---------------------------------------------------------------------------------
-
-
-def test_addresses_parse_or_fail_clearly() -> None:
-    assert parse_ray_address("none") == "local"
-    assert parse_ray_address("auto") == "auto"
-    assert parse_ray_address("10.0.0.5:6379") == "10.0.0.5:6379"
-    assert parse_ray_address("head-node.lab:6379") == "head-node.lab:6379"
-    for bad in ("", "6379", "host:", "host:99999", "ho st:1", "ray://x"):
-        with pytest.raises(TrainingError, match="--ray-address"):
-            parse_ray_address(bad)
-
-
-def test_results_come_in_completion_order(executor: RayExecutor, tmp_path: Path) -> None:
-    gate = tmp_path / "gate"
-    jobs = [str(gate), "x"]
-    order = []
-    for index, result in run_completed(executor, _gated_or_quick, jobs):
-        order.append((index, result))
-        gate.write_text("open", encoding="utf-8")  # the slow job can finish only after the quick one is in
-    assert order == [(1, "quick"), (0, "slow")]
-
-
-def test_no_more_tasks_in_flight_than_the_cap(head: str) -> None:
-    capped = RayExecutor(head, max_pending=1).setup()
-    try:
-        futures = [capped.submit(_interval, str(i)) for i in range(3)]
-        assert capped.in_flight <= 1
-        intervals = sorted(f.result(timeout=300) for f in futures)
-    finally:
-        capped.shutdown()
-    # Two CPUs are free, yet with a cap of one the tasks never overlap.
-    assert all(a[1] <= b[0] for a, b in itertools.pairwise(intervals))
-
-
-def test_each_task_declares_one_cpu_and_runs_one_torch_thread(executor: RayExecutor) -> None:
+def test_a_training_task_declares_one_cpu_and_runs_one_torch_thread(executor: RayExecutor) -> None:
     facts = executor.submit(_facts, 0).result(timeout=300)
-    assert facts["threads"] == 1
+    assert facts["threads"] == facts["interop"] == 1
     assert facts["resources"] == {"CPU": 1.0}
     assert facts["env"] == {**REPRODUCIBLE_ENV, "OMP_NUM_THREADS": "1"}
-    assert facts["pid"] != os.getpid()
-
-
-def test_a_killed_worker_is_recorded_and_its_job_retried(executor: RayExecutor, tmp_path: Path) -> None:
-    executor.take_failures()
-    marker = tmp_path / "attempted"
-    pid = executor.submit(_die_once, str(marker)).result(timeout=300)
-    assert marker.is_file() and pid != os.getpid()
-    failures = executor.take_failures()
-    assert len(failures) == 1
-    assert failures[0].attempt == 1 and failures[0].retried
-    assert "_die_once" in failures[0].task and "WorkerCrashedError" in failures[0].error
-    assert executor.take_failures() == []  # reported once
-
-
-def test_a_job_whose_workers_always_die_fails_after_its_attempts(head: str) -> None:
-    ex = RayExecutor(head, attempts=2).setup()
-    try:
-        with pytest.raises(WorkerLost, match="died 2 time"):
-            ex.submit(_die_always, "x").result(timeout=300)
-        assert [(f.attempt, f.retried) for f in ex.take_failures()] == [(1, True), (2, False)]
-    finally:
-        ex.shutdown()
-
-
-def test_a_jobs_own_error_is_raised_not_retried(executor: RayExecutor) -> None:
-    executor.take_failures()
-    with pytest.raises(TrainingError, match="bad job") as raised:
-        executor.submit(_refuse, "bad job").result(timeout=300)
-    assert type(raised.value) is TrainingError and str(raised.value) == "bad job"  # the job's own, not Ray's wrapper
-    assert executor.take_failures() == []
-
-
-def test_make_executor_joins_the_cluster(head: str) -> None:
-    ex = make_executor("ray", workers=3, ray_address=head)
-    try:
-        assert isinstance(ex, RayExecutor) and ex.max_pending == 3
-        assert ex.submit(_quick, "x").result(timeout=300) == "quick"
-    finally:
-        ex.shutdown()
 
 
 # --- the loop on Ray ------------------------------------------------------------------------------

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import pytest
 
+from vcrl.core.executor import local_executor, run_all
 from vcrl.core.mission import MissionFile
 from vcrl.training.estimate import EstimateJob, run_estimate_job
-from vcrl.training.executor import local_executor, run_all
 from vcrl.training.ppo import TrainJob, run_train_job
+from vcrl.training.workers import torch_worker
 
 from .conftest import BARRICADE, WARTHOG
 
@@ -21,7 +22,7 @@ def test_every_warthog_subtask_reaches_the_threshold_within_the_initial_budget(
     steps = warthog.training.initial_steps
     ids = [s.id for s in warthog.subtasks]
     models = {c: str(tmp_path / f"{c}.zip") for c in ids}
-    with local_executor(workers=2) as executor:
+    with local_executor(workers=2, setup=torch_worker()) as executor:
         cards = run_all(executor, run_train_job, [TrainJob(str(WARTHOG), c, steps, models[c]) for c in ids])
         jobs = [EstimateJob(str(WARTHOG), models[c], seed=1, eval_hz=hz) for c in ids for hz in (10.0, 80.0)]
         estimates = run_all(executor, run_estimate_job, jobs)

@@ -6,26 +6,38 @@ import os
 
 import pytest
 
-from vcrl.training.errors import TrainingError
-from vcrl.training.executor import (
+from vcrl.core.errors import ConfigError
+from vcrl.core.executor import (
+    ExecutorError,
     SerialExecutor,
+    WorkerSetup,
     available_cores,
     local_executor,
     make_executor,
+    open_channel,
+    parse_ray_address,
     run_all,
     run_completed,
     worker_failures,
 )
 
 
-def _worker_facts(tag: str) -> tuple[str, int, int]:
-    import torch
+def _worker_facts(tag: str) -> tuple[str, int, str | None, str | None]:
+    return tag, os.getpid(), os.environ.get("OMP_NUM_THREADS"), os.environ.get("VCRL_TEST_MARK")
 
-    return tag, os.getpid(), torch.get_num_threads()
+
+def mark_worker(threads: int) -> None:
+    """A setup's init: leaves a trace of having run, with its thread count."""
+    os.environ["VCRL_TEST_MARK"] = f"init {threads}"
 
 
 def _fail(message: str) -> None:
-    raise TrainingError(message)
+    raise ConfigError(message)
+
+
+def _report(channel: object) -> int:
+    channel.put(("job", os.getpid()))  # type: ignore[attr-defined]
+    return 1
 
 
 def test_serial_executor_runs_in_process_and_keeps_order() -> None:
@@ -38,16 +50,18 @@ def test_serial_executor_runs_in_process_and_keeps_order() -> None:
 def test_failures_surface_from_result() -> None:
     future = SerialExecutor().submit(_fail, "boom")
     assert future.done()
-    with pytest.raises(TrainingError, match="boom"):
+    with pytest.raises(ConfigError, match="boom"):
         future.result()
 
 
-def test_local_pool_runs_jobs_in_workers_with_one_torch_thread() -> None:
-    with local_executor(workers=1) as executor:
+def test_local_pool_workers_get_the_setup_before_their_jobs() -> None:
+    setup = WorkerSetup(env=(("VCRL_TEST_ENV", "x"),), threads=2, init=mark_worker)
+    with local_executor(workers=1, setup=setup) as executor:
         results = run_all(executor, _worker_facts, ["x", "y"])
     assert [r[0] for r in results] == ["x", "y"]
-    assert all(pid != os.getpid() for _, pid, _ in results)
-    assert {threads for _, _, threads in results} == {1}
+    assert all(pid != os.getpid() for _, pid, _, _ in results)
+    assert {(threads, mark) for _, _, threads, mark in results} == {("2", "init 2")}
+    assert setup.environment() == {"VCRL_TEST_ENV": "x", "OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}
 
 
 def test_default_pool_honours_the_available_cores() -> None:
@@ -57,13 +71,25 @@ def test_default_pool_honours_the_available_cores() -> None:
     finally:
         executor.shutdown()
     assert isinstance(make_executor("serial"), SerialExecutor)
-    with pytest.raises(TrainingError, match="executor: expected one of local, serial, ray, got 'cluster'"):
+    with pytest.raises(ExecutorError, match="executor: expected one of local, serial, ray, got 'cluster'"):
         make_executor("cluster")
+    with pytest.raises(ExecutorError, match="workers: must be >= 1, got 0"):
+        local_executor(0)
+
+
+def test_ray_addresses_parse_or_fail_clearly() -> None:
+    assert parse_ray_address("none") == "local"
+    assert parse_ray_address("auto") == "auto"
+    assert parse_ray_address("10.0.0.5:6379") == "10.0.0.5:6379"
+    assert parse_ray_address("head-node.lab:6379") == "head-node.lab:6379"
+    for bad in ("", "6379", "host:", "host:99999", "ho st:1", "ray://x"):
+        with pytest.raises(ExecutorError, match="--ray-address"):
+            parse_ray_address(bad)
 
 
 PARENT = """
 import os, sys, time
-from vcrl.training.executor import local_executor
+from vcrl.core.executor import local_executor
 pool = local_executor(workers=1)
 print(pool.submit(os.getpid).result(), flush=True)
 time.sleep(60)
@@ -71,7 +97,6 @@ time.sleep(60)
 
 
 def test_workers_die_with_a_killed_parent() -> None:
-    import os
     import signal
     import subprocess
     import sys
@@ -109,3 +134,22 @@ def test_run_completed_yields_every_job_once_with_its_index() -> None:
 
 def test_a_serial_executor_reports_no_worker_failures() -> None:
     assert worker_failures(SerialExecutor()) == []
+
+
+def test_a_channel_carries_messages_from_pool_workers_to_the_driver() -> None:
+    import queue
+
+    with local_executor(workers=1) as executor:
+        channel, close = open_channel(executor)
+        try:
+            assert executor.submit(_report, channel).result(timeout=60) == 1
+            tag, pid = channel.get(timeout=10)
+            assert tag == "job" and pid != os.getpid()
+            with pytest.raises(queue.Empty):
+                channel.get_nowait()
+        finally:
+            close()
+    serial, close = open_channel(SerialExecutor())
+    _report(serial)
+    assert serial.get_nowait() == ("job", os.getpid())
+    close()

@@ -1,70 +1,42 @@
-"""The Ray backend of the executor seam: jobs run as Ray tasks, on this machine or on a cluster.
+"""The Ray backend of the executor seam (`vcrl.core.executor`): jobs run as Ray tasks, here or on a cluster.
 
-`RayExecutor` is a `concurrent.futures.Executor`, so the loop (and anything else that
-takes an executor) runs on Ray unchanged. Ray's own patterns:
+`RayExecutor` is a `concurrent.futures.Executor`, so anything that takes an executor (the
+training loop, the SIL harness) runs on Ray unchanged. Ray's own patterns:
 
 - results in completion order: a dispatcher thread waits on the tasks in flight with
   `ray.wait` and completes each future as its task finishes;
 - a cap on pending tasks: at most `max_pending` in flight, the rest wait here, so a long
   batch neither floods the scheduler nor holds every job's arguments in the object store;
-- one task, one declared CPU (`cpus_per_task`) and that many torch threads, so Ray's
-  accounting is the machine's and tasks never oversubscribe a node;
-- small arguments: jobs carry paths into the run directory (shared storage on a cluster),
-  and the function itself goes by reference (module and name), never by value;
+- one task, its declared CPUs (`WorkerSetup.threads`) and that many threads in its libraries
+  (the setup's `init`), so Ray's accounting is the machine's and tasks never oversubscribe a node;
+- small arguments: jobs carry paths (shared storage on a cluster), and the function itself
+  goes by reference (module and name), never by value;
 - a dead worker (its process killed, its node lost, out of memory) is recorded as a
   `WorkerFailure` and the job is submitted again, up to `attempts` times; a job's own error
   is not retried. Ray's silent retries are off so that every failure is seen.
 
-Nothing here touches the run directory: a job writes its outputs atomically and the loop
-commits a result only once it is in, so a lost attempt leaves nothing half-written.
+Nothing here touches a job's outputs: a job writes them atomically (or sets aside what a lost
+attempt left) and its caller commits a result only once it is in. This is the one module of
+vcrl that imports `ray`, and only inside functions: importing it costs nothing without Ray.
 """
 
 from __future__ import annotations
 
-import ipaddress
+import sys
 import threading
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import CancelledError, Executor, Future
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, TextIO
 
-from vcrl.training import REPRODUCIBLE_ENV
-from vcrl.training.errors import TrainingError, WorkerLost
-from vcrl.training.executor import WorkerFailure
-
-LOCAL = "local"
-"""ray.init's address for a new Ray instance on this machine (rather than joining one it finds)."""
+from vcrl.core.executor import LOCAL_RAY, PLAIN, ExecutorError, WorkerFailure, WorkerLost, WorkerSetup
 
 
-def parse_ray_address(text: str) -> str:
-    """`auto` (the cluster this machine belongs to), `HOST:PORT` (its head node) or `none` (a new local Ray).
-
-    Returns the address for `ray.init` (`local` for `none`).
-    """
-    if text == "none":
-        return LOCAL
-    if text == "auto":
-        return text
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        msg = f"--ray-address: expected auto, none or HOST:PORT (e.g. 10.0.0.5:6379), got {text!r}"
-        raise TrainingError(msg)
-    try:
-        ipaddress.ip_address(host.strip("[]"))
-    except ValueError:
-        if not all(part and (part.replace("-", "").isalnum()) for part in host.split(".")):
-            msg = f"--ray-address: {host!r} is neither an IP address nor a host name"
-            raise TrainingError(msg) from None
-    return text
-
-
-def _run_task(torch_threads: int | None, fn: Callable[..., Any], args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
-    """In the Ray worker: the task's torch threads, then the job."""
-    if torch_threads is not None:
-        import torch
-
-        torch.set_num_threads(torch_threads)
+def _run_task(setup: WorkerSetup, fn: Callable[..., Any], args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+    """In the Ray worker: the setup's `init` (its libraries' threads), then the job."""
+    if setup.init is not None:
+        setup.init(setup.threads)
     return fn(*args, **kwargs)
 
 
@@ -86,30 +58,29 @@ class RayExecutor(Executor):
 
     `address`: `local` (a new Ray on this machine, `num_cpus` CPUs or all), `auto` or
     `HOST:PORT` (join a running cluster). `max_pending` defaults to twice the cluster's
-    task slots. `torch_threads` None leaves torch alone (jobs that never load it).
+    task slots. `setup`: each task's CPUs, its environment (the Ray job's, set when this
+    executor starts Ray) and the function that configures its worker.
     """
 
     def __init__(
         self,
-        address: str | None = LOCAL,
+        address: str | None = LOCAL_RAY,
         *,
         num_cpus: int | None = None,
         max_pending: int | None = None,
-        cpus_per_task: float = 1.0,
-        torch_threads: int | None = 1,
+        setup: WorkerSetup = PLAIN,
         attempts: int = 3,
     ) -> None:
         if max_pending is not None and max_pending < 1:
             msg = f"max_pending: must be >= 1, got {max_pending}"
-            raise TrainingError(msg)
+            raise ExecutorError(msg)
         if attempts < 1:
             msg = f"attempts: must be >= 1, got {attempts}"
-            raise TrainingError(msg)
-        self.address = address or LOCAL
+            raise ExecutorError(msg)
+        self.address = address or LOCAL_RAY
         self.num_cpus = num_cpus
         self.max_pending = max_pending
-        self.cpus_per_task = cpus_per_task
-        self.torch_threads = torch_threads
+        self.worker_setup = setup
         self.attempts = attempts
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -118,34 +89,39 @@ class RayExecutor(Executor):
         self._failures: list[WorkerFailure] = []
         self._closed = False
         self._owns_ray = False
+        self._stdout: TextIO | None = None
         self._thread: threading.Thread | None = None
         self._remote: Any = None
 
     def setup(self) -> RayExecutor:
-        """Start or join Ray, and the dispatcher. Raises `TrainingError` when no cluster answers."""
+        """Start or join Ray, and the dispatcher. Raises `ExecutorError` when no cluster answers."""
         import ray
 
-        threads = str(self.torch_threads or max(1, int(self.cpus_per_task)))
-        env = {**REPRODUCIBLE_ENV, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+        env = self.worker_setup.environment()
         if not ray.is_initialized():
             try:
                 ray.init(
                     address=self.address,
-                    num_cpus=self.num_cpus if self.address == LOCAL else None,
+                    num_cpus=self.num_cpus if self.address == LOCAL_RAY else None,
                     include_dashboard=False,
                     log_to_driver=False,
                     runtime_env={"env_vars": env},
                 )
             except ConnectionError as exc:
                 msg = f"--ray-address {self.address}: no Ray cluster answered ({exc})"
-                raise TrainingError(msg) from exc
+                raise ExecutorError(msg) from exc
             self._owns_ray = True
+            # Ray's driver prints its own note of each dead worker (one this executor records as a
+            # WorkerFailure) on sys.stdout: while connected, that is stderr, so that a command's
+            # stdout (a --json report) stays its own. Restored by shutdown().
+            self._stdout = sys.stdout
+            sys.stdout = sys.stderr
         if self.max_pending is None:
             resources: dict[str, float] = ray.cluster_resources()  # type: ignore[no-untyped-call]
-            slots = float(resources.get("CPU", 1.0)) / self.cpus_per_task
+            slots = float(resources.get("CPU", 1.0)) / self.worker_setup.threads
             self.max_pending = max(1, int(2 * slots))
         # Ray's own retries are off: a retry here is recorded first.
-        self._remote = ray.remote(_run_task).options(num_cpus=self.cpus_per_task, max_retries=0)
+        self._remote = ray.remote(_run_task).options(num_cpus=self.worker_setup.threads, max_retries=0)
         self._thread = threading.Thread(target=self._dispatch, name="vcrl-ray-dispatch", daemon=True)
         self._thread.start()
         return self
@@ -155,7 +131,7 @@ class RayExecutor(Executor):
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
         if self._thread is None:
             msg = "RayExecutor.submit before setup()"
-            raise TrainingError(msg)
+            raise RuntimeError(msg)
         future: Future[Any] = Future()
         with self._lock:
             if self._closed:
@@ -184,6 +160,14 @@ class RayExecutor(Executor):
         if self._owns_ray:
             ray.shutdown()
             self._owns_ray = False
+            if self._stdout is not None:
+                sys.stdout, self._stdout = self._stdout, None
+
+    def open_channel(self) -> tuple[Any, Callable[[], None]]:
+        """A Ray queue actor that holds no CPU (the task slots stay the jobs'); it ends with the Ray job."""
+        from ray.util.queue import Queue
+
+        return Queue(actor_options={"num_cpus": 0}), lambda: None
 
     def take_failures(self) -> list[WorkerFailure]:
         with self._lock:
@@ -206,7 +190,7 @@ class RayExecutor(Executor):
                 item = self._backlog.popleft()
                 if item.attempt == 1 and not item.future.set_running_or_notify_cancel():
                     continue
-                ref = self._remote.remote(self.torch_threads, item.fn, item.args, item.kwargs)
+                ref = self._remote.remote(self.worker_setup, item.fn, item.args, item.kwargs)
                 self._running[ref] = item
             return list(self._running)
 
