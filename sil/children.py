@@ -1,7 +1,8 @@
 """The harness's child processes: start, follow, signal and stop them, and reach the vehicle's control socket.
 
 Both children run in their own sessions; they are always stopped (SIGTERM to the process
-group, SIGKILL after a grace period), also when the harness fails or is interrupted.
+group, SIGKILL after a grace period), also when the harness fails or is interrupted, and on
+Linux the kernel kills them should the harness itself die.
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ import queue
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -43,6 +45,29 @@ class HarnessInterrupted(BaseException):
         self.signum = signum
 
 
+def _die_with_supervisor() -> Callable[[], None] | None:
+    """Linux: a function for the forked child that has the kernel SIGKILL it when the thread that
+    started it dies, so a harness killed with -9 (or a Ray worker lost under its run) leaves no
+    vehicle or daemon running on; elsewhere nothing (the harness's own cleanup is all there is).
+
+    It runs between fork and exec, so it only calls what was looked up before the fork.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    supervisor = os.getpid()
+    pr_set_pdeathsig = 1
+
+    def die_with_supervisor() -> None:
+        prctl(pr_set_pdeathsig, signal.SIGKILL)
+        if os.getppid() != supervisor:  # it died before the request took hold
+            os._exit(1)
+
+    return die_with_supervisor
+
+
 class Child:
     """A child process in its own session, its stdout read line by line by a thread.
 
@@ -62,7 +87,7 @@ class Child:
         try:
             self.proc = subprocess.Popen(
                 self.command, stdout=subprocess.PIPE, stderr=self._stderr, stdin=subprocess.DEVNULL, text=True,
-                start_new_session=True,
+                start_new_session=True, preexec_fn=_die_with_supervisor(),
             )
         except OSError as exc:
             self._log.close()

@@ -27,13 +27,16 @@ every attempt a system fault ended.
 
 from __future__ import annotations
 
+import functools
 import math
 import random
+import shutil
 import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field, replace
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -537,21 +540,33 @@ def bundle_info(ctx: HarnessContext) -> Json:
     }
 
 
+@dataclass(frozen=True)
+class RunJob:
+    """One run of a job: its matrix case (None for a plain run), index, faults and stale policy."""
+
+    case: str | None
+    index: int
+    faults: tuple[FaultPlan, ...]
+    on_stale: str | None
+
+
 def run_harness(config: HarnessConfig, *, matrix: Iterable[MatrixCase] = (),
                 progress: Callable[[str], None] = lambda text: None,
                 started: Callable[[Child], None] = lambda child: None,
-                finished: Callable[[RunResult], None] = lambda run: None, first: int = 1) -> HarnessReport:
+                finished: Callable[[RunResult], None] = lambda run: None, first: int = 1,
+                executor: Executor | None = None) -> HarnessReport:
     """`config.runs` runs with `config.faults` each, then one run per matrix case; the report.
 
     Runs are numbered from `first` (seed `config.seed + index - 1`), so that a job run in
     batches (`sil.certify`) draws each seed once; `finished(run)` hears of each run as it ends.
+    With an `executor` (`vcrl.core.executor`, e.g. Ray) each run is one of its jobs (`run_job`),
+    its children started in the worker; otherwise `config.jobs` threads here supervise them.
     """
     ctx = load_context(config)
     report = HarnessReport(config, [], bundle_info=bundle_info(ctx))
     last = first + config.runs - 1
-    jobs: list[tuple[str | None, int, tuple[FaultPlan, ...], str | None]] = [
-        (None, index, config.faults, None) for index in range(first, last + 1)]
-    jobs += [(case.name, last + k, case.faults, case.on_stale) for k, case in enumerate(matrix, 1)]
+    jobs = [RunJob(None, index, config.faults, None) for index in range(first, last + 1)]
+    jobs += [RunJob(case.name, last + k, case.faults, case.on_stale) for k, case in enumerate(matrix, 1)]
     results: dict[int, RunResult] = {}
     live: set[Child] = set()
     lock = threading.Lock()
@@ -561,14 +576,17 @@ def run_harness(config: HarnessConfig, *, matrix: Iterable[MatrixCase] = (),
             live.add(child)
         started(child)
 
-    def one(job: tuple[str | None, int, tuple[FaultPlan, ...], str | None]) -> None:
-        name, index, faults, on_stale = job
-        run = run_once(ctx, index, faults, on_stale, progress=progress, started=track)
-        progress((f"{name}: " if name else "") + run_line(run))
-        results[index] = run
+    def done(job: RunJob, run: RunResult) -> None:
+        progress((f"{job.case}: " if job.case else "") + run_line(run))
+        results[job.index] = run
         finished(run)
 
-    if config.jobs <= 1:
+    def one(job: RunJob) -> None:
+        done(job, run_once(ctx, job.index, job.faults, job.on_stale, progress=progress, started=track))
+
+    if executor is not None:
+        report.worker_failures += _run_on(executor, config, jobs, done, progress)
+    elif config.jobs <= 1:
         for job in jobs:
             one(job)
     else:
@@ -587,12 +605,80 @@ def run_harness(config: HarnessConfig, *, matrix: Iterable[MatrixCase] = (),
                 child.stop(grace=1.0)
             raise
         pool.shutdown()
-    for name, index, _, _ in jobs:
-        if name is None:
-            report.runs.append(results[index])
+    for job in jobs:
+        if job.case is None:
+            report.runs.append(results[job.index])
         else:
-            report.matrix.append((name, results[index]))
+            report.matrix.append((job.case, results[job.index]))
     return report
+
+
+def _run_on(executor: Executor, config: HarnessConfig, jobs: Sequence[RunJob],
+            done: Callable[[RunJob, RunResult], None], progress: Callable[[str], None]) -> list[Json]:
+    """Every job on the executor, each result taken as it comes (stored by index, so the report does
+    not depend on the order); the workers that died under a run, as recorded (each run retried)."""
+    from vcrl.core.executor import worker_failures
+
+    failures: list[Json] = []
+
+    def note() -> None:
+        for failure in worker_failures(executor):
+            failures.append(asdict(failure))
+            then = "retrying" if failure.retried else "giving up"
+            progress(f"worker lost under {failure.task} (attempt {failure.attempt}): {failure.error}; {then}")
+
+    futures: dict[Future[RunResult], RunJob] = {executor.submit(run_job, config, job): job for job in jobs}
+    waiting = set(futures)
+    try:
+        while waiting:
+            finished, waiting = wait(waiting, timeout=0.5, return_when=FIRST_COMPLETED)
+            note()
+            for future in sorted(finished, key=lambda f: futures[f].index):
+                done(futures[future], future.result())
+    except BaseException:
+        for future in waiting:  # not started yet: never started (the executor's owner stops the running ones)
+            future.cancel()
+        raise
+    note()
+    return failures
+
+
+@functools.lru_cache(maxsize=1)
+def _worker_context(config: HarnessConfig) -> HarnessContext:
+    """The job's context, loaded once per worker process (its runs share it)."""
+    return load_context(config)
+
+
+def run_job(config: HarnessConfig, job: RunJob) -> RunResult:
+    """One run in an executor's worker (a Ray task): what an earlier, lost attempt at it left is set aside first."""
+    set_aside(config.record_dir, job.index)
+    return run_once(_worker_context(config), job.index, job.faults, job.on_stale)
+
+
+LOST = "lost"
+"""Subdirectory of the record directory where the files of attempts whose worker died are kept."""
+
+
+def set_aside(record_dir: Path, index: int) -> list[Path]:
+    """Move what an attempt at run `index` left (its record, logs, truth log) into `record_dir/lost/run-NNN-K`.
+
+    A worker that died mid-run left them half-written; a retry writes a whole new set, and the
+    lost one stays as evidence, out of the way of the report's files. Returns the files moved.
+    """
+    stem = f"run-{index:03d}"
+    left = sorted(p for p in record_dir.glob(f"{stem}*") if p.name == stem or p.name.startswith(f"{stem}-"))
+    if not left:
+        return []
+    k = 1
+    while (record_dir / LOST / f"{stem}-{k}").exists():
+        k += 1
+    into = record_dir / LOST / f"{stem}-{k}"
+    into.mkdir(parents=True)
+    moved = []
+    for path in left:
+        shutil.move(str(path), into / path.name)
+        moved.append(into / path.name)
+    return moved
 
 
 def matrix_config(config: HarnessConfig) -> HarnessConfig:

@@ -27,6 +27,8 @@ class HarnessReport:
     runs: list[RunResult]
     matrix: list[tuple[str, RunResult]] = field(default_factory=list)
     bundle_info: Json = field(default_factory=dict)
+    worker_failures: list[Json] = field(default_factory=list)
+    """Executor workers that died under a run (`vcrl.core.executor.WorkerFailure`): each run was retried."""
 
     @property
     def all_runs(self) -> list[RunResult]:
@@ -111,6 +113,7 @@ class HarnessReport:
             "matrix": [{"case": name, **run.as_dict()} for name, run in self.matrix],
             "faults": self.fault_table(),
             "outcomes": self.outcomes(),
+            "worker_failures": self.worker_failures,
         }
 
 
@@ -132,7 +135,7 @@ def _clock_text(c: HarnessConfig) -> str:
     if not c.lockstep:
         return "real time (wall clock)"
     pace = "as fast as it goes" if math.isinf(c.speedup) else f"at most {c.speedup:g}x real time"
-    return f"lockstep {pace}, {c.jobs} at once"
+    return f"lockstep {pace}, " + ("one Ray task a run" if c.executor == "ray" else f"{c.jobs} at once")
 
 
 def _num(value: float | None, fmt: str = ".0f") -> str:
@@ -202,6 +205,10 @@ def format_report(report: HarnessReport) -> str:
         for row in rows:
             for note in row["notes"]:
                 lines.append(f"  {row['case']}: {note}")
+    if report.worker_failures:
+        lines.append("")
+        lines.append(f"worker failures (the runs were retried; what a lost attempt left is in {c.record_dir / 'lost'}):")
+        lines += [f"  {f['task']} attempt {f['attempt']}: {f['error']}" for f in report.worker_failures]
     lines.append("")
     lines.append(f"outcomes: {c.record_dir / 'outcomes.json'}   report: {c.record_dir / 'sil.json'}")
     return "\n".join(lines)

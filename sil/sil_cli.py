@@ -40,6 +40,12 @@ and 576 missions for 0.95 at 95%, each spending alpha / 2^i a side, the runs of 
 (--jobs). It reports the SIL lower bound beside the certificate's and the verdict: confirmed (exit
 0), refuted or undecided at the last look (exit 1); a system fault stops it and fails the job (exit 1).
 
+Ray (--executor ray, the cluster extra): each run, its vehicle and daemon, is one Ray task of one
+CPU, on this machine (--ray-address none) or on a cluster's nodes (auto or HOST:PORT; the bundle,
+the mission and --out on storage every node mounts at the same path). Runs come back as they finish
+and are stored by number, so the report equals the local one for the same seed; a worker that dies
+under a run is recorded in D/sil.json and the run retried, what the lost attempt left moved to D/lost.
+
 Faults (--faults, T s after the mission started executing, D s long): freeze@T+D, stuck@T+D,
 nan@T+D, cut@T+D, loss@T+D=P, mode@T[+D]=NAME (switched back after D), kill@T (kill -9 of the
 daemon). For each: stop latency (fault to the first zero command at the vehicle), stale commands
@@ -53,6 +59,7 @@ EXAMPLE = """\
 examples:
   vcrl sil bundles/warthog --runs 200 --jobs 2
   vcrl sil bundles/warthog --certify --jobs 2
+  vcrl sil bundles/warthog --runs 200 --executor ray --ray-address auto
   vcrl sil bundles/warthog --realtime --runs 5
   vcrl sil bundles/warthog --faults freeze@2+1,kill@6 --out sil-faults
   vcrl sil bundles/warthog --faults-matrix --json"""
@@ -97,7 +104,15 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     clock.add_argument("--realtime", action="store_true", help="vehicle and daemon on the wall clock instead")
     parser.add_argument("--speedup", type=speedup_factor, default=math.inf, metavar="N|max",
                         help="lockstep: at most N times real time, or max (default max)")
-    parser.add_argument("--jobs", type=int, default=1, metavar="N", help="runs at once, each its own vehicle and daemon (default 1)")
+    parser.add_argument("--jobs", type=int, default=None, metavar="N",
+                        help="runs at once, each its own vehicle and daemon (default 1); with --executor ray the cap on "
+                        "runs in flight (default twice the cluster's CPUs)")
+    parser.add_argument("--executor", choices=("local", "ray"), default="local",
+                        help="where runs go: supervised by this process (default), or one Ray task each, on this "
+                        "machine or a cluster (lockstep only; docs/cluster.md)")
+    parser.add_argument("--ray-address", default="none", metavar="auto|HOST:PORT|none",
+                        help="with --executor ray: the cluster to join (auto: the one this machine is in; HOST:PORT: "
+                        "its head), or none for a new Ray on this machine (default none)")
     parser.add_argument("--physics-hz", type=float, default=240.0, metavar="HZ",
                         help="the vehicle's physics rate (default 240, the fidelity the SIL is measured at; a lower "
                         "rate must be a multiple of the control rate: see docs/sil-vehicle.md for what it changes)")
@@ -113,12 +128,14 @@ def handle(args: argparse.Namespace) -> int:
 
     config = _config(args)
     previous = children.install_signal_handlers()
+    executor = None
     try:
+        executor = _executor(args)
         if args.certify:
-            return _certify(args, config)
+            return _certify(args, config, executor)
         matrix = faultplan.matrix_cases() if args.faults_matrix else ()
         report = harness.run_harness(harness.matrix_config(config) if args.faults_matrix else config,
-                                     matrix=matrix, progress=_progress)
+                                     matrix=matrix, progress=_progress, executor=executor)
         tree = sil_report.write_report(report)
         if args.plot:
             harness.plot_report(report, config.record_dir / "runs.png")
@@ -126,6 +143,8 @@ def handle(args: argparse.Namespace) -> int:
         print(f"vcrl sil: {exc} received: children stopped, records in {config.record_dir}", file=sys.stderr)
         return 128 + exc.signum
     finally:
+        if executor is not None:  # an interrupted batch: Ray stops the runs in flight (their workers, and so their children)
+            executor.shutdown(wait=True, cancel_futures=True)
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     if args.json:
@@ -135,7 +154,18 @@ def handle(args: argparse.Namespace) -> int:
     return 0 if report.passed() else 1
 
 
-def _certify(args: argparse.Namespace, config: Any) -> int:
+def _executor(args: argparse.Namespace) -> Any:
+    """None for runs supervised here; for --executor ray, one connected to the cluster (each run a task of one CPU:
+    in lockstep the vehicle and the daemon take turns)."""
+    if args.executor != "ray":
+        return None
+    from vcrl.core.executor import PLAIN, make_executor, parse_ray_address
+
+    _progress(f"vcrl sil: connecting to Ray ({args.ray_address})")
+    return make_executor("ray", args.jobs, parse_ray_address(args.ray_address), PLAIN)
+
+
+def _certify(args: argparse.Namespace, config: Any, executor: Any) -> int:
     import threading
     from dataclasses import replace
 
@@ -152,6 +182,7 @@ def _certify(args: argparse.Namespace, config: Any) -> int:
     rule = certify.rule_for(certificate)
     schedule = rule.schedule
     runs: list[Any] = []
+    failures: list[dict[str, Any]] = []
     info: dict[str, Any] = {}
     lock = threading.Lock()
     began = time.monotonic()
@@ -165,11 +196,13 @@ def _certify(args: argparse.Namespace, config: Any) -> int:
                 bar.finished(run.success)
 
         try:
-            part = harness.run_harness(replace(config, runs=count), first=first, progress=bar.say, finished=finished)
+            part = harness.run_harness(replace(config, runs=count), first=first, progress=bar.say, finished=finished,
+                                       executor=executor)
         finally:
             bar.close()
         info.update(part.bundle_info)
         runs.extend(part.runs)
+        failures.extend(part.worker_failures)
         return part.runs
 
     def on_look(look: Any) -> None:
@@ -178,7 +211,7 @@ def _certify(args: argparse.Namespace, config: Any) -> int:
 
     result = certify.certify(certificate, source, on_look=on_look)
     wall = time.monotonic() - began
-    report = sil_report.HarnessReport(replace(config, runs=len(runs)), runs, bundle_info=info)
+    report = sil_report.HarnessReport(replace(config, runs=len(runs)), runs, bundle_info=info, worker_failures=failures)
     tree = sil_report.write_report(report)
     tree["certify"] = {**result.as_dict(), "wall_time_s": wall}
     (config.record_dir / "sil.json").write_text(json.dumps(tree, indent=2, allow_nan=False) + "\n", encoding="utf-8")
@@ -207,13 +240,21 @@ def _config(args: argparse.Namespace) -> Any:
         given = "--realtime" if args.realtime else ("--faults" if args.faults else "--faults-matrix")
         msg = f"--certify: expected lockstep runs without faults (policy outcomes are the trials), got {given}"
         raise SilError(msg)
+    from vcrl.core.executor import parse_ray_address, require_ray
+
+    parse_ray_address(args.ray_address)
+    if args.executor == "ray":
+        if args.realtime:
+            msg = "--executor ray: expected lockstep runs (runs on the wall clock on shared workers spoil each other's timing), got --realtime"
+            raise SilError(msg)
+        require_ray()
     if args.runs < 1:
         msg = f"--runs: expected a number of runs >= 1, got {args.runs}"
         raise SilError(msg)
-    if args.jobs < 1:
+    if args.jobs is not None and args.jobs < 1:
         msg = f"--jobs: expected a number of runs at once >= 1, got {args.jobs}"
         raise SilError(msg)
-    if args.realtime and args.jobs > 1:
+    if args.realtime and (args.jobs or 1) > 1:
         msg = f"--jobs: expected 1 with --realtime (parallel runs on the wall clock disturb each other's timing), got {args.jobs}"
         raise SilError(msg)
     for option, value in (("--stale-ms", args.stale_ms), ("--max-wait", args.max_wait)):
@@ -261,6 +302,7 @@ def _config(args: argparse.Namespace) -> Any:
         link=tuple(link),
         lockstep=not args.realtime,
         speedup=args.speedup,
-        jobs=args.jobs,
+        jobs=args.jobs or 1,
+        executor=args.executor,
         physics_hz=args.physics_hz,
     )
