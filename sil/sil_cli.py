@@ -132,13 +132,16 @@ def handle(args: argparse.Namespace) -> int:
     try:
         executor = _executor(args)
         if args.certify:
-            return _certify(args, config, executor)
-        matrix = faultplan.matrix_cases() if args.faults_matrix else ()
-        report = harness.run_harness(harness.matrix_config(config) if args.faults_matrix else config,
-                                     matrix=matrix, progress=_progress, executor=executor)
-        tree = sil_report.write_report(report)
-        if args.plot:
-            harness.plot_report(report, config.record_dir / "runs.png")
+            code, output = _certify(args, config, executor)
+        else:
+            matrix = faultplan.matrix_cases() if args.faults_matrix else ()
+            report = harness.run_harness(harness.matrix_config(config) if args.faults_matrix else config,
+                                         matrix=matrix, progress=_progress, executor=executor)
+            tree = sil_report.write_report(report)
+            if args.plot:
+                harness.plot_report(report, config.record_dir / "runs.png")
+            output = json.dumps(tree, indent=2) if args.json else sil_report.format_report(report)
+            code = 0 if report.passed() else 1
     except children.HarnessInterrupted as exc:
         print(f"vcrl sil: {exc} received: children stopped, records in {config.record_dir}", file=sys.stderr)
         return 128 + exc.signum
@@ -147,11 +150,9 @@ def handle(args: argparse.Namespace) -> int:
             executor.shutdown(wait=True, cancel_futures=True)
         for signum, handler in previous.items():
             signal.signal(signum, handler)
-    if args.json:
-        print(json.dumps(tree, indent=2))
-    else:
-        print(sil_report.format_report(report))
-    return 0 if report.passed() else 1
+    # Printed once Ray is gone: while it is connected, the driver's stdout carries Ray's own notes (core.executor_ray).
+    print(output)
+    return code
 
 
 def _executor(args: argparse.Namespace) -> Any:
@@ -165,7 +166,8 @@ def _executor(args: argparse.Namespace) -> Any:
     return make_executor("ray", args.jobs, parse_ray_address(args.ray_address), PLAIN)
 
 
-def _certify(args: argparse.Namespace, config: Any, executor: Any) -> int:
+def _certify(args: argparse.Namespace, config: Any, executor: Any) -> tuple[int, str]:
+    """The sequential check; its exit code and what to print."""
     import threading
     from dataclasses import replace
 
@@ -215,12 +217,10 @@ def _certify(args: argparse.Namespace, config: Any, executor: Any) -> int:
     tree = sil_report.write_report(report)
     tree["certify"] = {**result.as_dict(), "wall_time_s": wall}
     (config.record_dir / "sil.json").write_text(json.dumps(tree, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    code = 0 if result.passed() else 1
     if args.json:
-        print(json.dumps(tree, indent=2))
-    else:
-        print(sil_report.format_report(report))
-        print(result.describe() + f"; {len(runs)} missions in {wall:.0f} s wall")
-    return 0 if result.passed() else 1
+        return code, json.dumps(tree, indent=2)
+    return code, sil_report.format_report(report) + "\n" + result.describe() + f"; {len(runs)} missions in {wall:.0f} s wall"
 
 
 def _progress(text: str) -> None:
