@@ -2,17 +2,20 @@
 
 The training round is four PPO jobs of the fork mission (tests/training/forkmission.py),
 one per subtask, as the loop submits them (`run_train_job`, a model path per job); the SIL
-batch is N runs of the test fixture bundle on warthog.yaml (vehicle and daemon processes
-per run), one Ray task per run. Each executor is warmed first (every worker has imported
-torch and SB3), so the times are of the work, not of starting Python.
+batch is N lockstep runs of the test fixture bundle on warthog.yaml from the entry centre,
+as `vcrl sil --runs N` runs them (`sil.harness.run_harness`): on Ray one task per run (its
+vehicle and daemon processes in the task's worker), locally `--jobs 2` threads of the driver
+supervising them. Each training executor is warmed first (every worker has imported torch
+and SB3), so the times are of the work, not of starting Python.
 
 Figures: wall time of each batch on a local Ray of 1 and of 2 CPUs and the speed-up
 (goal >= 1.7); Ray's overhead per task, as the round trip of an empty task on a warm
 worker and as the batch's wall time beyond the time spent inside the jobs, per job, in
-% of a training job (goal <= 5 %); the same round on the local process pool of 2 workers
-against Ray's. The machine is shared: the load average before and after goes with the
-figures, and so does each job's slowdown when two run at once (1.0 on two free cores),
-which bounds the speed-up whatever the executor.
+% of a training job (goal <= 5 %); the same round and the same SIL batch on the local pool
+of 2 against Ray's 2 workers, and whether every SIL batch gave the same runs (lockstep: the
+same seed, the same outcome and tick count). The machine is shared: the load average before
+and after goes with the figures, and so does each job's slowdown when two run at once (1.0
+on two free cores), which bounds the speed-up whatever the executor.
 """
 
 from __future__ import annotations
@@ -62,17 +65,8 @@ def _timed_train(job: Any) -> float:
     return time.perf_counter() - started
 
 
-def _timed_sil(job: tuple[Any, int]) -> float:
-    from vcrl.sil.harness import load_context, run_once
-
-    config, index = job
-    started = time.perf_counter()
-    run_once(load_context(config), index)
-    return time.perf_counter() - started
-
-
 def _batch(executor: Executor, fn: Callable[[Any], float], jobs: Sequence[Any]) -> dict[str, float]:
-    from vcrl.training.executor import run_completed
+    from vcrl.core.executor import run_completed
 
     started = time.perf_counter()
     inside = [seconds for _, seconds in run_completed(executor, fn, jobs)]
@@ -90,9 +84,9 @@ def _train_jobs(scratch: Path, tag: str, steps: int) -> list[Any]:
     return [TrainJob(str(mission), s, steps, str(scratch / tag / s / "model.zip"), seed=i) for i, s in enumerate(SUBTASKS)]
 
 
-def _sil_jobs(scratch: Path, tag: str, runs: int) -> list[Any]:
+def _sil_config(scratch: Path, tag: str, runs: int, executor: str, jobs: int = 1) -> Any:
     from tests.fixtures.bundles import make_test_bundle
-    from vcrl.sil.harness import HarnessConfig
+    from vcrl.sil.runs import HarnessConfig
 
     mission = ROOT / "missions" / "warthog.yaml"
     bundle = scratch / "bundle"
@@ -100,15 +94,29 @@ def _sil_jobs(scratch: Path, tag: str, runs: int) -> list[Any]:
         make_test_bundle(bundle, mission)
     records = scratch / tag
     records.mkdir(parents=True)
-    config = HarnessConfig(bundle=bundle, mission=mission, record_dir=records, runs=runs, start="centre")
-    return [(config, i + 1) for i in range(runs)]
+    return HarnessConfig(bundle=bundle, mission=mission, record_dir=records, runs=runs, start="centre", jobs=jobs,
+                         executor=executor)
+
+
+def _sil_batch(config: Any, executor: Executor | None = None) -> dict[str, Any]:
+    """The batch as `vcrl sil` runs it: wall time, time inside the runs, and what each run gave."""
+    from vcrl.sil.harness import run_harness
+
+    started = time.perf_counter()
+    report = run_harness(config, executor=executor)
+    wall = time.perf_counter() - started
+    inside = [run.wall_time for run in report.runs]
+    return {"wall_s": round(wall, 3), "inside_s": round(sum(inside), 3), "mean_job_s": round(statistics.mean(inside), 3),
+            "runs": [f"{run.outcome.value} {run.ticks.get('loop', {}).get('ticks')} ticks" for run in report.runs]}
 
 
 def _on_ray(cpus: int, scratch: Path, steps: int, sil_runs: int) -> dict[str, Any]:
-    from vcrl.training.ray_executor import RayExecutor
+    from vcrl.core.executor import PLAIN
+    from vcrl.core.executor_ray import RayExecutor
+    from vcrl.training.workers import torch_worker
 
     started = time.perf_counter()
-    ray = RayExecutor("local", num_cpus=cpus).setup()
+    ray = RayExecutor("local", num_cpus=cpus, setup=torch_worker()).setup()
     figures: dict[str, Any] = {"startup_s": round(time.perf_counter() - started, 3)}
     try:
         _warm_all(ray, cpus)
@@ -119,9 +127,9 @@ def _on_ray(cpus: int, scratch: Path, steps: int, sil_runs: int) -> dict[str, An
             trips.append(time.perf_counter() - t0)
         figures["empty_task_ms"] = round(1000 * statistics.median(trips), 2)
         figures["train"] = _batch(ray, _timed_train, _train_jobs(scratch, f"ray{cpus}", steps))
-        sil_ray = RayExecutor("local", torch_threads=None).setup()  # joins the Ray above; SIL loads no torch
+        sil_ray = RayExecutor("local", setup=PLAIN).setup()  # joins the Ray above; a SIL run loads no torch
         try:
-            figures["sil"] = _batch(sil_ray, _timed_sil, _sil_jobs(scratch, f"sil{cpus}", sil_runs))
+            figures["sil"] = _sil_batch(_sil_config(scratch, f"sil{cpus}", sil_runs, "ray"), sil_ray)
         finally:
             sil_ray.shutdown()
     finally:
@@ -129,12 +137,14 @@ def _on_ray(cpus: int, scratch: Path, steps: int, sil_runs: int) -> dict[str, An
     return figures
 
 
-def _on_pool(workers: int, scratch: Path, steps: int) -> dict[str, Any]:
-    from vcrl.training.executor import local_executor
+def _on_pool(workers: int, scratch: Path, steps: int, sil_runs: int) -> dict[str, Any]:
+    from vcrl.core.executor import local_executor
+    from vcrl.training.workers import torch_worker
 
-    with local_executor(workers) as pool:
+    with local_executor(workers, torch_worker()) as pool:
         _warm_all(pool, workers)
-        return {"train": _batch(pool, _timed_train, _train_jobs(scratch, f"pool{workers}", steps))}
+        train = _batch(pool, _timed_train, _train_jobs(scratch, f"pool{workers}", steps))
+    return {"train": train, "sil": _sil_batch(_sil_config(scratch, f"silpool{workers}", sil_runs, "local", jobs=workers))}
 
 
 def _overhead(result: dict[str, Any]) -> dict[str, float]:
@@ -156,7 +166,7 @@ def run(quick: bool) -> dict[str, Any]:
         scratch = Path(tmp)
         one = _on_ray(1, scratch, steps, sil_runs)
         two = _on_ray(2, scratch, steps, sil_runs)
-        pool = _on_pool(2, scratch, steps)
+        pool = _on_pool(2, scratch, steps, sil_runs)
     figures: dict[str, Any] = {
         "steps_per_job": steps,
         "jobs": len(SUBTASKS),
@@ -175,5 +185,8 @@ def run(quick: bool) -> dict[str, Any]:
     }
     figures["sil_runs"] = sil_runs
     figures["sil_speedup_1_to_2"] = round(one["sil"]["wall_s"] / two["sil"]["wall_s"], 3)
+    figures["sil_speedup_goal"] = 1.7
     figures["sil_run_slowdown_1_to_2"] = round(two["sil"]["mean_job_s"] / one["sil"]["mean_job_s"], 3)
+    figures["sil_pool_over_ray_wall_ratio"] = round(pool["sil"]["wall_s"] / two["sil"]["wall_s"], 3)
+    figures["sil_same_runs_everywhere"] = one["sil"]["runs"] == two["sil"]["runs"] == pool["sil"]["runs"]
     return figures

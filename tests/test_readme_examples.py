@@ -69,6 +69,10 @@ EXAMPLES: dict[str, Instead | CoveredBy | Background] = {
     "# a private Ray on this machine": CoveredBy("tests/training/test_ray_executor.py"),
     "vcrl train missions/warthog.yaml --out /shared/runs/warthog --executor ray --ray-address auto    "
     "# the cluster this node is in": CoveredBy("tests/training/test_ray_executor.py"),
+    "vcrl sil bundles/warthog --runs 2 --executor ray --out sil-ray                     # each run one Ray task here":
+        CoveredBy("tests/sil/test_sil_ray.py::test_a_batch_on_ray_equals_the_local_batch"),
+    "vcrl sil bundles/warthog --certify --executor ray --ray-address auto --out /shared/sil   # on the cluster":
+        CoveredBy("tests/sil/test_sil_ray.py::test_certify_on_ray_draws_the_local_missions_and_verdict"),
     "vcrl run bundles/fork-signed --trust bundle-signing.pub --connect udpin:0.0.0.0:14550":
         CoveredBy("tests/export/test_signing.py"),
     "vcrl sil-vehicle --mission missions/warthog.yaml --listen udp:127.0.0.1:14550 --lockstep-hz 80 --speedup max":
