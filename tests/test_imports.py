@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-HEAVY = ("torch", "stable_baselines3", "gymnasium", "pybullet", "cvxpy", "rosbags", "matplotlib")
+HEAVY = ("torch", "stable_baselines3", "gymnasium", "pybullet", "cvxpy", "rosbags", "matplotlib", "ray")
 
 
 def _modules(package: str) -> list[str]:
