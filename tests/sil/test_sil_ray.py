@@ -203,3 +203,20 @@ def test_certify_on_ray_draws_the_local_missions_and_verdict(ray_cluster: str, t
     for index in range(1, 5):
         stem = f"run-1/run-{index:03d}"
         assert _cmd_vel_sha256(tmp_path / "ray" / stem) == _cmd_vel_sha256(tmp_path / "local" / stem)
+
+
+@pytest.mark.parametrize(("extra", "line"), [
+    (("--executor", "ray", "--realtime"), "error: --executor ray: expected lockstep runs (runs on the wall clock on "
+                                          "shared workers spoil each other's timing), got --realtime"),
+    (("--executor", "ray", "--ray-address", "head:port"),
+     "error: --ray-address: expected auto, none or HOST:PORT (e.g. 10.0.0.5:6379), got 'head:port'"),
+])
+@pytest.mark.timeout(120)
+def test_bad_ray_options_are_one_line_and_exit_2_before_anything_runs(extra: tuple[str, ...], line: str,
+                                                                      short_bundles: dict[str, Path],
+                                                                      short_mission: Path, tmp_path: Path) -> None:
+    done = run_sil_cli(str(short_bundles["one"]), "--mission", str(short_mission), "--out", str(tmp_path / "out"),
+                       *extra, timeout=100)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [line]
+    assert not (tmp_path / "out").exists()
