@@ -47,6 +47,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from vcrl.core.frames import METRES_PER_DEGREE, MIN_LONGITUDE_SCALE, FrameTransform
 from vcrl.core.regions import wrap_angle
+from vcrl.runtime import wire
 from vcrl.sil.errors import SilError
 from vcrl.sil.estimator import Estimate, NoiseSpec
 from vcrl.sil.faults import TelemetryState
@@ -157,11 +158,43 @@ def geodesy_for(
     return Geodesy(FrameTransform(-east, -north, rotation), (origin_lat, origin_lon, alt))
 
 
-def mavlink_parser() -> Any:
-    """A MAVLink 2 parser of this dialect that never raises on hostile bytes."""
-    parser = mavlink.MAVLink(None)
-    parser.robust_parsing = True
-    return parser
+class Packed(NamedTuple):
+    """An outgoing message of a high-rate stream, kept as its fields: framed by `vcrl.runtime.wire`'s
+    encoder (the bytes pymavlink's packing gives, at a fraction of the cost), again when a stuck
+    stream repeats it."""
+
+    name: str
+    """pymavlink's lower-case message name, e.g. `attitude`."""
+    fields: dict[str, Any]
+
+    def get_type(self) -> str:
+        return self.name.upper()
+
+
+_FAST_DECODE: dict[int, Any] = {
+    cls.id: cls for cls in (mavlink.MAVLink_set_position_target_local_ned_message,)
+}
+"""Messages the runtime sends at its control rate, decoded without pymavlink's byte-wise parser
+(array-free layouts only: the unpacked tuple maps straight onto the constructor's order)."""
+
+
+def fast_message(frame: wire.Frame) -> Message | None:
+    """The pymavlink message object of an unsigned, CRC-checked frame of a `_FAST_DECODE` type, built as
+    pymavlink's own decoder builds it (fields, header); None for any other frame."""
+    cls = _FAST_DECODE.get(frame.msg_id)
+    if cls is None or frame.signed:
+        return None
+    unpacker = cls.unpacker
+    payload = frame.payload
+    if len(payload) < unpacker.size:
+        payload = payload + bytes(unpacker.size - len(payload))  # MAVLink 2 trailing-zero truncation
+    values = unpacker.unpack(payload[: unpacker.size])
+    msg = cls(*[values[i] for i in cls.orders])
+    msg._msgbuf = bytearray(frame.raw)
+    msg._header = mavlink.MAVLink_header(
+        frame.msg_id, 0, frame.raw[3], len(frame.payload), frame.seq, frame.system_id, frame.component_id
+    )
+    return msg
 
 
 def _quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
@@ -268,7 +301,7 @@ class Autopilot:
         self.armed = False
         self.intervals: dict[int, float | None] = dict(self.default_intervals)
         self._next_due: dict[int, float] = dict.fromkeys(self.intervals, 0.0)
-        self._last_state_msgs: dict[int, Message] = {}
+        self._last_state_msgs: dict[int, Message | Packed] = {}
         self._requested: list[int] = []
         self._outbox: list[bytes] = []
         self.sent_counts: dict[str, int] = {}
@@ -280,6 +313,7 @@ class Autopilot:
         self._estimate: Estimate | None = None
         self._phases = random.Random(seed)
         """Where in its interval a stream starts when asked for (each stream keeps its own schedule)."""
+        self._streams = self._builders()
 
     # -- to be provided by a personality ------------------------------------------------
     boot_mode: ClassVar[str]
@@ -350,14 +384,22 @@ class Autopilot:
         self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
         self.events.append({"event": "statustext", "t": now, "severity": severity, "text": text})
 
-    def _send(self, msg: Message) -> None:
-        self._outbox.append(msg.pack(self.mav))
+    def _send(self, msg: Message | Packed) -> None:
+        if isinstance(msg, Packed):
+            self._outbox.append(self._frame(msg))
+        else:
+            self._outbox.append(msg.pack(self.mav))
         name = msg.get_type()
         self.sent_counts[name] = self.sent_counts.get(name, 0) + 1
 
+    def _frame(self, msg: Packed) -> bytes:
+        """`msg` framed as pymavlink's `pack` frames it (with the parser's sequence number, which only
+        pymavlink's `send` would advance)."""
+        return wire.encode(msg.name, self.mav.seq, self.system_id, self.component_id, **msg.fields)
+
     def timesync_request(self, ns: int) -> bytes:
         """A TIMESYNC request carrying the vehicle's time (ns): the lockstep clock's beacon."""
-        return bytes(self.mav.timesync_encode(0, ns).pack(self.mav))
+        return self._frame(Packed("timesync", {"tc1": 0, "ts1": ns, "target_system": 0, "target_component": 0}))
 
     def drain(self) -> list[bytes]:
         """Datagrams to send (one MAVLink frame each), oldest first."""
@@ -386,10 +428,19 @@ class Autopilot:
 
     def receive(self, datagram: bytes, now: float) -> list[MotionCommand]:
         """Parse and act on one datagram from the runtime; returns the motion setpoints in it."""
-        try:
-            messages = self.mav.parse_buffer(datagram) or []
-        except mavlink.MAVError:
-            return []
+        messages = None
+        if not self.mav.buf_len():
+            # The runtime's one well-formed frame per datagram: pymavlink's parser holds nothing back,
+            # so decoding it here gives what the parser would (anything else still goes through it).
+            parsed = wire.parse(datagram)
+            if len(parsed.frames) == 1 and not parsed.bad:
+                fast = fast_message(parsed.frames[0])
+                messages = None if fast is None else [fast]
+        if messages is None:
+            try:
+                messages = self.mav.parse_buffer(datagram) or []
+            except mavlink.MAVError:
+                return []
         commands = []
         for msg in messages:
             command = self._handle(msg, now)
@@ -516,7 +567,7 @@ class Autopilot:
         if msg_id == MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
             self._send_global_origin()
             return
-        build = self._builders().get(msg_id)
+        build = self._streams.get(msg_id)
         if build is None:
             return
         if msg_id in STATE_MESSAGES:
@@ -539,7 +590,7 @@ class Autopilot:
             return
         self._send(build(ned_state(est, self.geodesy), est))
 
-    def _builders(self) -> dict[int, Callable[[NedState, Estimate], Message]]:
+    def _builders(self) -> dict[int, Callable[[NedState, Estimate], Message | Packed]]:
         return {
             MAV.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
             MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
@@ -560,13 +611,13 @@ class Autopilot:
             MAV.MAV_TYPE_GROUND_ROVER, self.autopilot_type, self.base_mode(), self.custom_mode(), status
         )
 
-    def _attitude(self, s: NedState, est: Estimate) -> Message:
-        return self.mav.attitude_encode(
-            s.time_boot_ms, s.roll, s.pitch, s.yaw, s.rollspeed, s.pitchspeed, s.yawspeed
-        )
+    def _attitude(self, s: NedState, est: Estimate) -> Packed:
+        return Packed("attitude", {"time_boot_ms": s.time_boot_ms, "roll": s.roll, "pitch": s.pitch, "yaw": s.yaw,
+                                   "rollspeed": s.rollspeed, "pitchspeed": s.pitchspeed, "yawspeed": s.yawspeed})
 
-    def _local_position(self, s: NedState, est: Estimate) -> Message:
-        return self.mav.local_position_ned_encode(s.time_boot_ms, s.x, s.y, s.z, s.vx, s.vy, 0.0)
+    def _local_position(self, s: NedState, est: Estimate) -> Packed:
+        return Packed("local_position_ned", {"time_boot_ms": s.time_boot_ms, "x": s.x, "y": s.y, "z": s.z,
+                                             "vx": s.vx, "vy": s.vy, "vz": 0.0})
 
     def _global_position(self, s: NedState, est: Estimate) -> Message:
         lat, lon = self.geodesy.latlon(s.y, s.x)

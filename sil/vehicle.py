@@ -49,7 +49,8 @@ from typing import Any
 
 from vcrl.core.jsonio import json_safe
 from vcrl.core.mission import MissionFile, Pose
-from vcrl.sil.autopilot import PERSONALITIES, Autopilot, MotionCommand, geodesy_for, mavlink_parser
+from vcrl.runtime import wire
+from vcrl.sil.autopilot import PERSONALITIES, Autopilot, MotionCommand, geodesy_for
 from vcrl.sil.drive import DriveLimits, SkidSteerDrive
 from vcrl.sil.errors import SilError
 from vcrl.sil.estimator import Estimate, Estimator, NoiseSpec
@@ -238,11 +239,12 @@ class Vehicle:
         self._locked = config.lockstep_hz is not None
         """Waiting for answers (False once the daemon counts as gone, until it answers again)."""
         self._inbox: list[tuple[bytes, tuple[str, int]]] = []
+        self._held: list[bytes] = []
+        """Datagrams due to the daemon while locked, sent just before the next beacon."""
         self._pause: tuple[float | None, str | None] | None = None
         self.paused = False
         """Held still by a control `pause` until `resume`."""
         self._should_stop: Callable[[], bool] = lambda: False
-        self._clock_parser = mavlink_parser()
         self._closed = False
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
@@ -375,6 +377,7 @@ class Vehicle:
             "faults": [r.as_dict() for r in self.faults.records],
             "commands": self.commands,
             "lockstep": self.lockstep.as_dict() if self.config.lockstep_hz is not None else None,
+            "cpu_s": time.process_time(),
         }
 
     # -- one step ------------------------------------------------------------------------
@@ -383,18 +386,24 @@ class Vehicle:
         t = self.world.time
         if self._pause is not None:
             self._hold(t)
-        if self._steps_per_tick is not None and self.world.steps % self._steps_per_tick == 0:
+        beacon = self._steps_per_tick is not None and self.world.steps % self._steps_per_tick == 0
+        if beacon:
             self._lockstep(t)
         wall = time.time()
-        if self._control is not None:
-            # Before the fault board: a fault asked for now starts in this very step.
+        if self._control is not None and (beacon or not self._locked):
+            # Before the fault board: a fault asked for now starts in this very step. Locked, the
+            # socket is read while the beacon waits, so once per control period is enough.
             for request, address in self._receive(self._control):
                 self._control_request(request, address, t)
         for record in self.faults.starting(t, wall):
             self._start_fault(record, t)
         cut = self.faults.link_cut(t)
         extra_loss = self.faults.extra_loss(t)
-        inbox, self._inbox = self._inbox + self._receive_link(), []
+        inbox, self._inbox = self._inbox, []
+        if beacon or not self._locked:
+            # Locked, the daemon sends only inside its tick, which ends with the answer that
+            # _lockstep waited for: between beacons the socket has nothing to read.
+            inbox += self._receive_link()
         for datagram, address in inbox:
             if cut:
                 self.to_vehicle.sent += 1
@@ -406,9 +415,14 @@ class Vehicle:
         for datagram in self.to_vehicle.due(t):
             for command in self.autopilot.receive(datagram, t):
                 self._note_command(command)
-        truth = self.world.state()
-        self.estimate = self.estimator.update(t, truth)
-        if self._loop_period is None or t >= self._next_loop - 1e-9:
+        looping = self._loop_period is None or t >= self._next_loop - 1e-9
+        logging = t >= self._next_truth - 1e-9
+        # The full true state and the estimate only where they are read: the autopilot's loop
+        # passes (which is all the autopilot sees) and the truth log's samples.
+        truth = self.world.state() if looping or logging else None
+        if looping:
+            assert truth is not None
+            self.estimate = self.estimator.update(t, truth)
             self._loop(t)
         for event in self.autopilot.events:
             self._event(**event)
@@ -422,16 +436,30 @@ class Vehicle:
         for datagram in self.to_runtime.due(t):
             if self._peer is None:
                 self.to_runtime.lost += 1  # nobody to send to yet (listening, no peer heard)
-                continue
-            try:
-                self._sock.sendto(datagram, self._peer)
-            except OSError:
-                self.to_runtime.lost += 1
+            elif self._locked:
+                # The daemon reads nothing before the next beacon: it all goes out just ahead of it,
+                # one datagram each as before, so the daemon wakes once per tick instead of per datagram.
+                self._held.append(datagram)
+            else:
+                self._send_link(datagram)
         self._watch_world(t, truth)
-        if t >= self._next_truth - 1e-9:
+        if logging:
+            assert truth is not None
             self._next_truth += 1.0 / self.config.truth_hz
             self._log_state(t, wall, truth)
         self.world.step()
+
+    def _send_link(self, datagram: bytes) -> None:
+        assert self._peer is not None
+        try:
+            self._sock.sendto(datagram, self._peer)
+        except OSError:
+            self.to_runtime.lost += 1
+
+    def _flush_held(self) -> None:
+        held, self._held = self._held, []
+        for datagram in held:
+            self._send_link(datagram)
 
     def _loop(self, t: float) -> None:
         """The autopilot's main loop: supervision, streams, then the drive controller."""
@@ -451,6 +479,7 @@ class Vehicle:
     # -- lockstep ------------------------------------------------------------------------
     def _lockstep(self, t: float) -> None:
         """Send the time beacon of this control period and wait for the daemon's answer (bounded)."""
+        self._flush_held()
         if self._peer is None or self.lockstep.released:
             return
         ns = self.world.steps * 1_000_000_000 // round(self.config.physics_hz)
@@ -535,20 +564,13 @@ class Vehicle:
         """ts1 of a TIMESYNC answer (tc1 != 0) in this datagram, else None (a cheap header check first)."""
         if self.config.lockstep_hz is None:
             return None
-        if len(datagram) >= 10 and datagram[0] == 0xFD:
-            msg_id = datagram[7] | datagram[8] << 8 | datagram[9] << 16
-        elif len(datagram) >= 6 and datagram[0] == 0xFE:
-            msg_id = datagram[5]
-        else:
+        # The daemon speaks MAVLink 2 (runtime.wire, which parses each datagram on its own, so hostile
+        # bytes leave nothing behind for the next).
+        if len(datagram) < 10 or datagram[0] != 0xFD or datagram[7] | datagram[8] << 8 | datagram[9] << 16 != TIMESYNC_ID:
             return None
-        if msg_id != TIMESYNC_ID:
-            return None
-        try:
-            messages = self._clock_parser.parse_buffer(datagram) or []
-        except Exception:  # hostile bytes: not a clock message, let the autopilot reject them
-            return None
-        for msg in messages:
-            if msg.get_type() == "TIMESYNC" and msg.tc1 != 0:
+        for frame in wire.parse(datagram).frames:
+            msg = wire.decode(frame)
+            if isinstance(msg, wire.Timesync) and msg.tc1 != 0:
                 return int(msg.ts1)
         return None
 
@@ -608,19 +630,22 @@ class Vehicle:
         elif spec.kind == "mode" and spec.value is not None:
             self.autopilot.force_mode(spec.value, t)
 
-    def _watch_world(self, t: float, truth: TrueState) -> None:
+    def _watch_world(self, t: float, truth: TrueState | None) -> None:
+        """Collisions and leaving the site, every step (`truth`: this step's state if already read)."""
         contacts = self.world.contacts()
         if contacts != self._contacts:
+            truth = truth or self.world.state()
             # Sorted: the truth log's events come in one order run after run (sets of str do not).
             for name in sorted(set(contacts) - set(self._contacts)):
                 self._event(event="collision", t=t, obstacle=name, x=truth.x, y=truth.y, psi=truth.psi, v=truth.v)
             for name in sorted(set(self._contacts) - set(contacts)):
                 self._event(event="contact_end", t=t, obstacle=name)
             self._contacts = contacts
+        x, y = (truth.x, truth.y) if truth is not None else self.world.position()
         b, r = self.config.mission.site.bounds, self.config.mission.robot.footprint_radius
-        outside = not (b.xmin + r <= truth.x <= b.xmax - r and b.ymin + r <= truth.y <= b.ymax - r)
+        outside = not (b.xmin + r <= x <= b.xmax - r and b.ymin + r <= y <= b.ymax - r)
         if outside != self._out_of_bounds:
-            self._event(event="out_of_bounds" if outside else "back_in_bounds", t=t, x=truth.x, y=truth.y)
+            self._event(event="out_of_bounds" if outside else "back_in_bounds", t=t, x=x, y=y)
             self._out_of_bounds = outside
 
     def _log_state(self, t: float, wall: float, truth: TrueState) -> None:
@@ -725,6 +750,7 @@ class Vehicle:
                 if lag > MAX_LAG:
                     self.timing.slips += 1
                     deadline = finished
+        self._flush_held()
         summary = self.summary()
         self._log("summary", **summary)
         return summary

@@ -258,6 +258,11 @@ class World:
             pitch_rate=-wx * sin_psi + wy * cos_psi,
         )
 
+    def position(self) -> tuple[float, float]:
+        """The robot's (x, y) in the site frame (m): the one per-step read besides the contacts."""
+        (x, y, _), _ = self._pb.getBasePositionAndOrientation(self.robot, physicsClientId=self._cid)
+        return x, y
+
     def contacts(self) -> tuple[str, ...]:
         """Names of the obstacles the robot touches now (sorted, unique)."""
         touching = {

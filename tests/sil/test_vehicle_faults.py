@@ -112,7 +112,8 @@ def test_link_cut_drops_both_ways_and_the_last_command_is_held(start_vehicle, co
     assert peer.received("HEARTBEAT", cut_at + 0.05) == []
     vehicle_sleep(vehicle, 2.0)
     record = vehicle.status()["faults"][0]
-    assert record["first_zero_command"] >= fault["end"], "the first stop arrives when the link is back"
+    # The fault board's own tolerance: start + duration and steps / physics_hz may differ in the last bit.
+    assert record["first_zero_command"] >= fault["end"] - 1e-9, "the first stop arrives when the link is back"
     assert peer.received("LOCAL_POSITION_NED", cut_at + 2.5 / SPEEDUP + 0.05)
 
 
