@@ -405,3 +405,62 @@ def test_ardupilot_streams_asked_for_at_once_keep_their_own_schedules() -> None:
     position, attitude = sent["LOCAL_POSITION_NED"], sent["ATTITUDE"]
     assert len(position) == pytest.approx(80, abs=2) and len(attitude) == pytest.approx(80, abs=2)
     assert position - attitude and attitude - position, "some loop passes send only one of the two"
+
+
+def test_stream_frames_are_the_bytes_pymavlink_packs_also_stuck_and_nan() -> None:
+    from vcrl.sil.autopilot import MAV, ArduPilotRover
+
+    autopilot = ArduPilotRover(geodesy=geodesy_for(None, None), noise=NO_NOISE, ekf_delay=0.0, seed=1)
+    reference = MAV.MAVLink(None, srcSystem=1, srcComponent=1)
+    rng = random.Random(5)
+    for k in range(200):
+        t = k * 0.025
+        est = Estimate(t, *(rng.uniform(-50.0, 50.0) for _ in range(13)))
+        s = ned_state(est, autopilot.geodesy, nan=k % 7 == 0)
+        frames = [
+            (autopilot._frame(autopilot._attitude(s, est)),
+             reference.attitude_encode(s.time_boot_ms, s.roll, s.pitch, s.yaw, s.rollspeed, s.pitchspeed, s.yawspeed)),
+            (autopilot._frame(autopilot._local_position(s, est)),
+             reference.local_position_ned_encode(s.time_boot_ms, s.x, s.y, s.z, s.vx, s.vy, 0.0)),
+            (autopilot.timesync_request(k * 12_500_000), reference.timesync_encode(0, k * 12_500_000)),
+        ]  # fmt: skip
+        for ours, theirs in frames:
+            assert ours == bytes(theirs.pack(reference)), theirs.get_type()
+    # A stuck stream repeats the last good message: the same bytes again.
+    autopilot.intervals = {MAV.MAVLINK_MSG_ID_ATTITUDE: 0.02}
+    autopilot._next_due = {MAV.MAVLINK_MSG_ID_ATTITUDE: 0.0}
+    est = Estimate(0.0, 1.0, 2.0, 0.0, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    autopilot.tick(0.0, est, TelemetryState.NORMAL)
+    autopilot.tick(0.02, est._replace(t=0.02, psi=1.0), TelemetryState.STUCK)
+    autopilot.tick(0.04, est._replace(t=0.04, psi=1.0), TelemetryState.NORMAL)
+    sent = [f for f in autopilot.drain() if reference.parse_buffer(f)[0].get_type() == "ATTITUDE"]
+    assert len(sent) == 3 and sent[0] == sent[1] != sent[2]
+
+
+def test_setpoints_decode_as_pymavlink_decodes_them_and_hostile_bytes_still_go_through_pymavlink() -> None:
+    from vcrl.runtime import wire
+    from vcrl.sil.autopilot import MAV, ArduPilotRover, fast_message
+
+    sender = MAV.MAVLink(None, srcSystem=1, srcComponent=191)
+    fields = (1234, 1, 1, MAV.MAV_FRAME_BODY_NED, 0b0000_0101_1100_0111, 0.0, 0.0, 0.0, 1.5, -0.25, 0.0,
+              0.0, 0.0, 0.0, 0.0, 0.5)  # fmt: skip
+    for values in (fields, fields[:8] + (0.0,) * 8):  # the second truncated to its first bytes on the wire
+        raw = bytes(sender.set_position_target_local_ned_encode(*values).pack(sender))
+        (frame,) = wire.parse(raw).frames
+        ours, theirs = fast_message(frame), MAV.MAVLink(None).parse_buffer(raw)[0]
+        assert ours is not None and ours.to_dict() == theirs.to_dict()
+        assert (ours.get_srcSystem(), ours.get_srcComponent(), ours.get_seq()) == (1, 191, theirs.get_seq())
+    heartbeat = bytes(sender.heartbeat_encode(18, 8, 0, 0, 4).pack(sender))
+    assert fast_message(wire.parse(heartbeat).frames[0]) is None, "only the control-rate setpoints take the fast path"
+
+    autopilot = ArduPilotRover(geodesy=geodesy_for(None, None), noise=NO_NOISE, ekf_delay=0.0)
+    autopilot.mode = "GUIDED"
+    raw = bytes(sender.set_position_target_local_ned_encode(*fields).pack(sender))
+    assert [c.accepted for c in autopilot.receive(raw, 1.0)] == [True]
+    # Half a frame waits in pymavlink's stream buffer: the fast path must not jump the queue; per datagram,
+    # the commands are what pymavlink alone makes of the same bytes.
+    plain = MAV.MAVLink(None)
+    plain.robust_parsing = True
+    for datagram in (raw[:20], raw, raw[20:], raw, b"\xfd" + bytes(40), raw, raw[:-1], raw):
+        expected = [m for m in plain.parse_buffer(datagram) or [] if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        assert len(autopilot.receive(datagram, 1.1)) == len(expected)
