@@ -7,9 +7,12 @@ training). Each run: the pybullet vehicle (default estimator noise, ArduPilot
 personality) and the unmodified daemon as separate processes over UDP on 127.0.0.1,
 the start pose uniform over c0's entry region.
 
-Figures: lockstep throughput (simulated seconds per wall second) of one run at a time and of
-two at once (`--jobs 2`), beside a real-time run in the same benchmark (goal >= 10x real time
-per core, and 200 missions in <= 10 min: quick runs 1 + 4 lockstep runs, full 4 + 200); the
+Figures: lockstep throughput (simulated seconds per wall second, in all and per core) of one run
+at a time and of two at once (`--jobs 2`), beside a real-time run in the same benchmark (goal >= 10x
+real time per core, and 200 missions in <= 10 min: quick runs 1 + 4 lockstep runs and extrapolates
+the 200, full runs 4 + 200 and measures them), each batch with the CPU seconds per mission of its
+child processes (the vehicle's own count beside the rest: daemon, startups) and the load average
+around it, since the machine is shared; the
 success rate over the two-at-once batch (goal >= 0.95) with its 95%
 Clopper-Pearson interval beside the manifest's predicted reach; per subtask the SIL
 success ratio beside the manifest's p_hat (the sim-to-sim gap); the vehicle's
@@ -24,6 +27,7 @@ the fault; full runs all eight.
 from __future__ import annotations
 
 import os
+import resource
 import statistics
 import tempfile
 import time
@@ -79,8 +83,32 @@ def _fault_figures(report: Any) -> dict[str, Any]:
     return out
 
 
-def _batch(bundle: Path, scratch: Path, name: str, **fields: Any) -> tuple[Any, float]:
-    """One `run_harness` job in its own record directory: (its report, its wall seconds)."""
+class Batch:
+    """What one `run_harness` job cost: wall seconds, the CPU seconds of its child processes (every
+    vehicle and daemon, reaped), and the load average around it (the machine is shared)."""
+
+    def __init__(self) -> None:
+        self.load_before = os.getloadavg()[0]
+        self._children = self._cpu()
+        self._began = time.monotonic()
+        self.wall = 0.0
+        self.children_cpu = 0.0
+        self.load_after = 0.0
+
+    @staticmethod
+    def _cpu() -> float:
+        usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return usage.ru_utime + usage.ru_stime
+
+    def end(self) -> Batch:
+        self.wall = time.monotonic() - self._began
+        self.children_cpu = self._cpu() - self._children
+        self.load_after = os.getloadavg()[0]
+        return self
+
+
+def _batch(bundle: Path, scratch: Path, name: str, **fields: Any) -> tuple[Any, Batch]:
+    """One `run_harness` job in its own record directory: (its report, what it cost)."""
     from vcrl.sil import harness
     from vcrl.sil import runs as sil_runs
 
@@ -90,19 +118,30 @@ def _batch(bundle: Path, scratch: Path, name: str, **fields: Any) -> tuple[Any, 
     config = sil_runs.HarnessConfig(bundle=bundle, mission=MISSION, record_dir=record_dir, **fields)
     if matrix:
         config = harness.matrix_config(config)
-    began = time.monotonic()
+    cost = Batch()
     report = harness.run_harness(config, matrix=matrix)
-    return report, time.monotonic() - began
+    return report, cost.end()
 
 
-def _throughput(report: Any, wall: float, jobs: int) -> dict[str, Any]:
-    """Simulated seconds per wall second of a batch, in all and per core used."""
-    sim = sum(run.sim_time or 0.0 for run in report.all_runs)
+def _throughput(report: Any, cost: Batch, jobs: int) -> dict[str, Any]:
+    """Simulated seconds per wall second of a batch, in all and per core used, and the CPU it took:
+    per mission, the vehicle's share (its own count) and the rest (the daemon, both startups)."""
+    runs = report.all_runs
+    wall = cost.wall
+    sim = sum(run.sim_time or 0.0 for run in runs)
     cores = min(jobs, os.cpu_count() or 1)
-    return {"runs": len(report.all_runs), "jobs": jobs, "sim_s": sim, "wall_s": wall,
+    vehicle_cpu = [run.vehicle["cpu_s"] for run in runs if run.vehicle.get("cpu_s") is not None]
+    cpu_per_mission = cost.children_cpu / len(runs) if runs else None
+    return {"runs": len(runs), "jobs": jobs, "sim_s": sim, "wall_s": wall,
             "sim_per_wall": sim / wall if wall > 0 else None,
             "sim_per_wall_per_core": sim / wall / cores if wall > 0 else None,
-            "wall_per_mission_s": wall / len(report.all_runs) if report.all_runs else None,
+            "wall_per_mission_s": wall / len(runs) if runs else None,
+            "cpu_per_mission_s": cpu_per_mission,
+            "vehicle_cpu_per_mission_s": statistics.fmean(vehicle_cpu) if vehicle_cpu else None,
+            "daemon_and_rest_cpu_per_mission_s": (
+                cpu_per_mission - statistics.fmean(vehicle_cpu) if vehicle_cpu and cpu_per_mission else None),
+            "sim_per_cpu_s": sim / cost.children_cpu if cost.children_cpu > 0 else None,
+            "load_average": [cost.load_before, cost.load_after],
             "system_faults": len(report.system_faults())}
 
 
@@ -114,9 +153,9 @@ def run(quick: bool) -> dict[str, Any]:
         bundle, bundle_name = _bundle(scratch)
         # Throughput: lockstep as fast as it goes, one run at a time and two at once, and real
         # time (the wall clock, as on the robot) in the same benchmark run, on the same machine state.
-        single, single_wall = _batch(bundle, scratch, "lockstep-1", runs=1 if quick else 4, jobs=1)
-        report, batch_wall = _batch(bundle, scratch, "lockstep-2", runs=4 if quick else 200, jobs=2)
-        realtime, realtime_wall = _batch(bundle, scratch, "realtime", runs=1, lockstep=False)
+        single, single_cost = _batch(bundle, scratch, "lockstep-1", runs=1 if quick else 4, jobs=1)
+        report, batch_cost = _batch(bundle, scratch, "lockstep-2", runs=4 if quick else 200, jobs=2)
+        realtime, realtime_cost = _batch(bundle, scratch, "realtime", runs=1, lockstep=False)
 
         cases = faultplan.matrix_cases()
         if quick:
@@ -127,15 +166,29 @@ def run(quick: bool) -> dict[str, Any]:
         realtime_matrix = None
         if not quick:
             realtime_matrix, _ = _batch(bundle, scratch, "matrix-realtime", matrix=cases, lockstep=False)
-    throughput = {
-        "lockstep_jobs1": _throughput(single, single_wall, 1),
-        "lockstep_jobs2": _throughput(report, batch_wall, 2),
-        "realtime": _throughput(realtime, realtime_wall, 1),
+    jobs1, jobs2 = _throughput(single, single_cost, 1), _throughput(report, batch_cost, 2)
+    throughput: dict[str, Any] = {
+        "lockstep_jobs1": jobs1,
+        "lockstep_jobs2": jobs2,
+        "realtime": _throughput(realtime, realtime_cost, 1),
         "goal_per_core": GOAL_SPEEDUP,
         "goal_200_missions_wall_s": GOAL_200_WALL,
     }
-    per_mission = throughput["lockstep_jobs2"]["wall_per_mission_s"]
-    throughput["projected_200_missions_wall_s"] = None if per_mission is None else 200 * per_mission
+    # Against real time, measured in this benchmark run: the same mission on the wall clock.
+    realtime_rate = throughput["realtime"]["sim_per_wall"]
+    for figures in (jobs1, jobs2):
+        rate = figures["sim_per_wall_per_core"]
+        figures["x_realtime_per_core"] = rate / realtime_rate if rate and realtime_rate else None
+        figures["meets_goal_per_core"] = bool(rate and rate >= GOAL_SPEEDUP)
+    per_mission = jobs2["wall_per_mission_s"]
+    throughput["missions_200_wall_s"] = {
+        "measured": jobs2["wall_s"] if jobs2["runs"] >= 200 else None,
+        "extrapolated_from_jobs2": None if per_mission is None else 200 * per_mission,
+        # What the two cores could do with nothing else running: the batch's CPU per mission spread over both.
+        "cpu_bound_2_cores": None if jobs2["cpu_per_mission_s"] is None else 200 * jobs2["cpu_per_mission_s"] / 2,
+        "load_average": jobs2["load_average"],
+    }
+    throughput["meets_goal_200"] = bool(per_mission and 200 * per_mission <= GOAL_200_WALL)
     rate = report.success_rate() or {"runs": 0, "successes": 0, "rate": 0.0, "interval": [0.0, 1.0]}
     info = report.bundle_info
     outcomes = report.outcomes()["subtasks"]
