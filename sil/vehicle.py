@@ -632,7 +632,8 @@ class Vehicle:
 
     def _watch_world(self, t: float, truth: TrueState | None) -> None:
         """Collisions and leaving the site, every step (`truth`: this step's state if already read)."""
-        contacts = self.world.contacts()
+        x, y = (truth.x, truth.y) if truth is not None else self.world.position()
+        contacts = self.world.contacts(x, y)
         if contacts != self._contacts:
             truth = truth or self.world.state()
             # Sorted: the truth log's events come in one order run after run (sets of str do not).
@@ -641,7 +642,6 @@ class Vehicle:
             for name in sorted(set(self._contacts) - set(contacts)):
                 self._event(event="contact_end", t=t, obstacle=name)
             self._contacts = contacts
-        x, y = (truth.x, truth.y) if truth is not None else self.world.position()
         b, r = self.config.mission.site.bounds, self.config.mission.robot.footprint_radius
         outside = not (b.xmin + r <= x <= b.xmax - r and b.ymin + r <= y <= b.ymax - r)
         if outside != self._out_of_bounds:

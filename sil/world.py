@@ -50,6 +50,9 @@ _MASSLESS_LINKS = (
     "front_bumper_link",
     "rear_bumper_link",
 )
+CONTACT_REACH = 2.0
+"""How far (m) from the robot's base origin any part of the Husky (about 1 x 0.7 m) could touch an
+obstacle: farther from every obstacle's bounding box, the contact query is skipped."""
 _LEFT_WHEELS = ("front_left_wheel_link", "rear_left_wheel_link")
 _RIGHT_WHEELS = ("front_right_wheel_link", "rear_right_wheel_link")
 
@@ -134,6 +137,10 @@ class World:
             self.ground = c.loadURDF("plane.urdf")
             c.changeDynamics(self.ground, -1, lateralFriction=GROUND_FRICTION)
             self.obstacle_names: dict[int, str] = {}
+            self._near_boxes = tuple(
+                (min(xs) - CONTACT_REACH, max(xs) + CONTACT_REACH, min(ys) - CONTACT_REACH, max(ys) + CONTACT_REACH)
+                for xs, ys in (tuple(zip(*o.vertices, strict=True)) for o in mission.site.obstacles)
+            )
             for obstacle in mission.site.obstacles:
                 for body in self._add_obstacle(obstacle):
                     self.obstacle_names[body] = obstacle.name
@@ -263,8 +270,13 @@ class World:
         (x, y, _), _ = self._pb.getBasePositionAndOrientation(self.robot, physicsClientId=self._cid)
         return x, y
 
-    def contacts(self) -> tuple[str, ...]:
-        """Names of the obstacles the robot touches now (sorted, unique)."""
+    def contacts(self, x: float | None = None, y: float | None = None) -> tuple[str, ...]:
+        """Names of the obstacles the robot touches now (sorted, unique); given the robot's (x, y), none
+        when it is out of reach of every obstacle (the per-step case: cheaper than asking pybullet)."""
+        if x is not None and y is not None and not any(
+            xmin <= x <= xmax and ymin <= y <= ymax for xmin, xmax, ymin, ymax in self._near_boxes
+        ):
+            return ()
         touching = {
             self.obstacle_names[point[2]]
             for point in self._pb.getContactPoints(bodyA=self.robot, physicsClientId=self._cid)

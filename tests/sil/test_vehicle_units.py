@@ -312,6 +312,22 @@ def test_world_builds_boxes_convex_and_concave_obstacles() -> None:
         world.close()
 
 
+def test_contacts_skipped_out_of_reach_are_the_contacts_pybullet_reports() -> None:
+    mission = _mission(buildings=[{"name": "box", "rect": {"xmin": 3.0, "xmax": 5.0, "ymin": -1.0, "ymax": 1.0}}])
+    world = World(mission, pose(0.0, 0.0, 0.0))
+    try:
+        seen = []
+        world.set_wheel_speeds(8.0, 8.0)  # straight into the box's west face
+        for _ in range(int(3.0 * world.physics_hz)):
+            world.step()
+            x, y = world.position()
+            assert world.contacts(x, y) == world.contacts()
+            seen.append(world.contacts(x, y))
+        assert seen[0] == () and ("box",) in seen, "free at the start, then against the box"
+    finally:
+        world.close()
+
+
 def test_spawn_inside_or_against_an_obstacle_is_refused() -> None:
     mission = load_mission(ROOT / "missions" / "warthog.yaml")
     with pytest.raises(SilError, match="central-building"):
