@@ -85,24 +85,27 @@ def _fault_figures(report: Any) -> dict[str, Any]:
 
 class Batch:
     """What one `run_harness` job cost: wall seconds, the CPU seconds of its child processes (every
-    vehicle and daemon, reaped), and the load average around it (the machine is shared)."""
+    vehicle and daemon, reaped) and of the harness itself (this process: following the runs, reading
+    their records), and the load average around it (the machine is shared)."""
 
     def __init__(self) -> None:
         self.load_before = os.getloadavg()[0]
-        self._children = self._cpu()
+        self._children, self._harness = self._cpu(resource.RUSAGE_CHILDREN), self._cpu(resource.RUSAGE_SELF)
         self._began = time.monotonic()
         self.wall = 0.0
         self.children_cpu = 0.0
+        self.harness_cpu = 0.0
         self.load_after = 0.0
 
     @staticmethod
-    def _cpu() -> float:
-        usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    def _cpu(who: int) -> float:
+        usage = resource.getrusage(who)
         return usage.ru_utime + usage.ru_stime
 
     def end(self) -> Batch:
         self.wall = time.monotonic() - self._began
-        self.children_cpu = self._cpu() - self._children
+        self.children_cpu = self._cpu(resource.RUSAGE_CHILDREN) - self._children
+        self.harness_cpu = self._cpu(resource.RUSAGE_SELF) - self._harness
         self.load_after = os.getloadavg()[0]
         return self
 
@@ -125,7 +128,8 @@ def _batch(bundle: Path, scratch: Path, name: str, **fields: Any) -> tuple[Any, 
 
 def _throughput(report: Any, cost: Batch, jobs: int) -> dict[str, Any]:
     """Simulated seconds per wall second of a batch, in all and per core used, and the CPU it took:
-    per mission, the vehicle's share (its own count) and the rest (the daemon, both startups)."""
+    per mission, the vehicle's share (its own count), the rest of the children (the daemon, and both
+    processes' startup) and the harness's."""
     runs = report.all_runs
     wall = cost.wall
     sim = sum(run.sim_time or 0.0 for run in runs)
@@ -140,7 +144,8 @@ def _throughput(report: Any, cost: Batch, jobs: int) -> dict[str, Any]:
             "vehicle_cpu_per_mission_s": statistics.fmean(vehicle_cpu) if vehicle_cpu else None,
             "daemon_and_rest_cpu_per_mission_s": (
                 cpu_per_mission - statistics.fmean(vehicle_cpu) if vehicle_cpu and cpu_per_mission else None),
-            "sim_per_cpu_s": sim / cost.children_cpu if cost.children_cpu > 0 else None,
+            "harness_cpu_per_mission_s": cost.harness_cpu / len(runs) if runs else None,
+            "sim_per_cpu_s": sim / (cost.children_cpu + cost.harness_cpu) if cost.children_cpu > 0 else None,
             "load_average": [cost.load_before, cost.load_after],
             "system_faults": len(report.system_faults())}
 
@@ -174,8 +179,9 @@ def run(quick: bool) -> dict[str, Any]:
         "goal_per_core": GOAL_SPEEDUP,
         "goal_200_missions_wall_s": GOAL_200_WALL,
     }
-    # Against real time, measured in this benchmark run: the same mission on the wall clock.
-    realtime_rate = throughput["realtime"]["sim_per_wall"]
+    # Against real time, measured in this benchmark run: the same mission on the wall clock (no ratio
+    # when that run failed, as a loaded machine makes it: its rate would be of a shorter, broken run).
+    realtime_rate = None if throughput["realtime"]["system_faults"] else throughput["realtime"]["sim_per_wall"]
     for figures in (jobs1, jobs2):
         rate = figures["sim_per_wall_per_core"]
         figures["x_realtime_per_core"] = rate / realtime_rate if rate and realtime_rate else None
@@ -184,8 +190,10 @@ def run(quick: bool) -> dict[str, Any]:
     throughput["missions_200_wall_s"] = {
         "measured": jobs2["wall_s"] if jobs2["runs"] >= 200 else None,
         "extrapolated_from_jobs2": None if per_mission is None else 200 * per_mission,
-        # What the two cores could do with nothing else running: the batch's CPU per mission spread over both.
-        "cpu_bound_2_cores": None if jobs2["cpu_per_mission_s"] is None else 200 * jobs2["cpu_per_mission_s"] / 2,
+        # What the two cores could do with nothing else running: the batch's CPU per mission (children
+        # and harness) spread over both.
+        "cpu_bound_2_cores": None if not jobs2["runs"] else 200 * (
+            jobs2["cpu_per_mission_s"] + jobs2["harness_cpu_per_mission_s"]) / 2,
         "load_average": jobs2["load_average"],
     }
     throughput["meets_goal_200"] = bool(per_mission and 200 * per_mission <= GOAL_200_WALL)
