@@ -239,8 +239,6 @@ class Vehicle:
         self._locked = config.lockstep_hz is not None
         """Waiting for answers (False once the daemon counts as gone, until it answers again)."""
         self._inbox: list[tuple[bytes, tuple[str, int]]] = []
-        self._held: list[bytes] = []
-        """Datagrams due to the daemon while locked, sent just before the next beacon."""
         self._pause: tuple[float | None, str | None] | None = None
         self.paused = False
         """Held still by a control `pause` until `resume`."""
@@ -436,30 +434,17 @@ class Vehicle:
         for datagram in self.to_runtime.due(t):
             if self._peer is None:
                 self.to_runtime.lost += 1  # nobody to send to yet (listening, no peer heard)
-            elif self._locked:
-                # The daemon reads nothing before the next beacon: it all goes out just ahead of it,
-                # one datagram each as before, so the daemon wakes once per tick instead of per datagram.
-                self._held.append(datagram)
-            else:
-                self._send_link(datagram)
+                continue
+            try:
+                self._sock.sendto(datagram, self._peer)
+            except OSError:
+                self.to_runtime.lost += 1
         self._watch_world(t, truth)
         if logging:
             assert truth is not None
             self._next_truth += 1.0 / self.config.truth_hz
             self._log_state(t, wall, truth)
         self.world.step()
-
-    def _send_link(self, datagram: bytes) -> None:
-        assert self._peer is not None
-        try:
-            self._sock.sendto(datagram, self._peer)
-        except OSError:
-            self.to_runtime.lost += 1
-
-    def _flush_held(self) -> None:
-        held, self._held = self._held, []
-        for datagram in held:
-            self._send_link(datagram)
 
     def _loop(self, t: float) -> None:
         """The autopilot's main loop: supervision, streams, then the drive controller."""
@@ -479,7 +464,6 @@ class Vehicle:
     # -- lockstep ------------------------------------------------------------------------
     def _lockstep(self, t: float) -> None:
         """Send the time beacon of this control period and wait for the daemon's answer (bounded)."""
-        self._flush_held()
         if self._peer is None or self.lockstep.released:
             return
         ns = self.world.steps * 1_000_000_000 // round(self.config.physics_hz)
@@ -750,7 +734,6 @@ class Vehicle:
                 if lag > MAX_LAG:
                     self.timing.slips += 1
                     deadline = finished
-        self._flush_held()
         summary = self.summary()
         self._log("summary", **summary)
         return summary
