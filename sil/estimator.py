@@ -1,7 +1,7 @@
 """The vehicle's state estimator: what its EKF would report, not the simulator's truth.
 
-Each physics step the estimate is the true state plus a drifting bias plus white
-noise:
+At each of the autopilot's loop passes (every physics step for PX4, 50 Hz for ArduPilot)
+the estimate is the true state plus a drifting bias plus white noise:
 - position (x, y): bias + N(0, position_sigma^2) per axis; the bias is a random walk
   with `position_drift` m/sqrt(s) per axis (GPS-like slow wander);
 - heading: bias + N(0, heading_sigma^2); bias random walk `heading_drift` rad/sqrt(s);
