@@ -53,7 +53,10 @@ def observe(
     a scalar path that skips numpy's per-call overhead; it agrees with the array
     path to within one float32 rounding (tested).
     """
-    if all(isinstance(a, float) for a in (x, y, psi, v, omega, gx, gy, gpsi)):
+    if (  # spelled out, not all(...) over a generator: this test runs every control tick
+        isinstance(x, float) and isinstance(y, float) and isinstance(psi, float) and isinstance(v, float)
+        and isinstance(omega, float) and isinstance(gx, float) and isinstance(gy, float) and isinstance(gpsi, float)
+    ):
         return _observe_floats(x, y, psi, v, omega, gx, gy, gpsi)  # type: ignore[arg-type]
     x, y, psi, v, omega, gx, gy, gpsi = np.broadcast_arrays(
         *(np.asarray(a, dtype=np.float64) for a in (x, y, psi, v, omega, gx, gy, gpsi))

@@ -716,14 +716,11 @@ class MavlinkLink:
         x, y, psi = transform.local_to_site(east, north, psi_local)
         v = position.v_north * math.cos(attitude.yaw_ned) + position.v_east * math.sin(attitude.yaw_ned)
         # The estimate is as old as its older half.
-        self._latest = Telemetry(
-            stamp=min(position.stamp, attitude.stamp),
-            received=min(position.received, attitude.received),
-            x=x,
-            y=y,
-            psi=psi,
-            v=v,
-            omega=yaw_rate_frd_from_flu(attitude.yaw_rate_frd),
+        self._latest = Telemetry(  # positional: keywords cost a NamedTuple twice as much, every tick
+            min(position.stamp, attitude.stamp),  # stamp
+            min(position.received, attitude.received),  # received
+            x, y, psi, v,
+            yaw_rate_frd_from_flu(attitude.yaw_rate_frd),  # omega
         )
 
     # -- periodic duties --------------------------------------------------------------------

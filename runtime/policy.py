@@ -14,9 +14,10 @@ is the one used. A `Policy` is not thread-safe: the buffers are shared by calls.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -46,6 +47,23 @@ def session_options() -> ort.SessionOptions:
     # Warnings (e.g. about unused initializers) would reach the robot's log as noise.
     options.log_severity_level = 3
     return options
+
+
+def _bound_run(session: ort.InferenceSession, binding: ort.IOBinding) -> Callable[[], object]:
+    """One bound inference as a call without arguments.
+
+    `InferenceSession.run_with_iobinding` checks for WebGPU graph capture on every call
+    (two extra calls into the C++ session) before it runs the native binding; with the
+    CPU provider that check never applies, and skipping it cut about 1.8 us of the
+    7.5 us run on this VM (benchmarks/bench_tick.py). Its native objects are private
+    attributes, so when an onnxruntime lacks them the public method is used.
+    """
+    native_session = getattr(session, "_sess", None)
+    native_binding = getattr(binding, "_iobinding", None)
+    run = getattr(native_session, "run_with_iobinding", None)
+    if run is None or native_binding is None or session.get_providers() != ["CPUExecutionProvider"]:
+        return functools.partial(session.run_with_iobinding, binding)
+    return functools.partial(run, native_binding, None)
 
 
 def _contract_error(model: str, field: str, expected: str, got: object) -> BundleError:
@@ -109,7 +127,7 @@ class Policy:
         self._binding.bind_output(
             OUTPUT_NAME, "cpu", 0, np.float32, list(self._output.shape), self._output.ctypes.data
         )
-        self._run_bound = self.session.run_with_iobinding
+        self._run_bound = _bound_run(self.session, self._binding)
 
     def _check_contract(self) -> bool:
         inputs = self.session.get_inputs()
@@ -137,7 +155,7 @@ class Policy:
             msg = f"{self.name}: observation is not finite: {self._input_row.tolist()}"
             raise RuntimeFault(msg)
         try:
-            self._run_bound(self._binding)
+            self._run_bound()
         except Exception as exc:  # onnxruntime's own exception types; the daemon stops on RuntimeFault
             msg = f"{self.name}: inference failed: {exc}"
             raise RuntimeFault(msg) from exc

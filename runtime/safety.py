@@ -101,7 +101,9 @@ class SafetyMonitor:
             return Verdict(Hazard.PREFLIGHT, self.gate)
         if telemetry is None:
             return Verdict(Hazard.NO_TELEMETRY, "no telemetry yet")
-        if not all(math.isfinite(value) for value in telemetry):
+        # A sum of floats is finite only when every term is (the fast path of every tick); a sum that
+        # overflowed from finite values is told apart by the exact test.
+        if not math.isfinite(sum(telemetry)) and not all(math.isfinite(value) for value in telemetry):
             return Verdict(Hazard.NONFINITE_TELEMETRY, f"non-finite telemetry {_fields(telemetry)}")
         if abs(telemetry.v) > self.config.max_speed or abs(telemetry.omega) > self.config.max_yaw_rate:
             return Verdict(

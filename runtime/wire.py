@@ -64,6 +64,11 @@ class ParseResult(NamedTuple):
     """Offset of an incomplete frame at the end (len(data) when none); streams keep data[rest:]."""
 
 
+# NamedTuples built from a tuple, without their generated __new__ (half the cost): the parse of every datagram.
+_frame: Callable[[tuple[int, int, int, int, bytes, bool, bytes]], Frame] = functools.partial(tuple.__new__, Frame)
+_result: Callable[[tuple[list[Frame], int, int]], ParseResult] = functools.partial(tuple.__new__, ParseResult)
+
+
 def parse(data: bytes, *, final: bool = True) -> ParseResult:
     """Frames in `data`, from a clean parser state.
 
@@ -79,8 +84,8 @@ def parse(data: bytes, *, final: bool = True) -> ParseResult:
             msg_id = data[7] | data[8] << 8 | data[9] << 16
             extra = _EXTRA_BYTES.get(msg_id)
             if extra is not None and _crc(data[1:body_end] + extra) == data[body_end] | data[body_end + 1] << 8:
-                frame = Frame(msg_id, data[5], data[6], data[4], data[HEADER_LEN:body_end], bool(signed_flag), data)
-                return ParseResult([frame], 0, end)
+                frame = _frame((msg_id, data[5], data[6], data[4], data[HEADER_LEN:body_end], bool(signed_flag), data))
+                return _result(([frame], 0, end))
     frames: list[Frame] = []
     bad = 0
     pos = 0
@@ -113,16 +118,14 @@ def parse(data: bytes, *, final: bool = True) -> ParseResult:
             bad += 1
             pos += 1  # resynchronise on the next magic inside this frame
             continue
-        frames.append(
-            Frame(msg_id, sysid, compid, seq, data[pos + HEADER_LEN : body_end], signed, data[pos : pos + size])
-        )
+        frames.append(_frame((msg_id, sysid, compid, seq, data[pos + HEADER_LEN : body_end], signed, data[pos : pos + size])))
         pos += size
     if pos < end:
         if final:
             bad += 1
             pos = end
-        return ParseResult(frames, bad, pos)
-    return ParseResult(frames, bad, end)
+        return _result((frames, bad, pos))
+    return _result((frames, bad, end))
 
 
 # --- signing ---------------------------------------------------------------------------------

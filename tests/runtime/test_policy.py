@@ -98,6 +98,17 @@ def test_session_is_tuned_for_single_sample_latency() -> None:
     assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
 
 
+def test_act_runs_the_native_binding_and_matches_the_public_run() -> None:
+    policy = Policy(controller_model(LOW, HIGH), name="controller")
+    # The per-call wrapper is skipped for the CPU provider: the native binding's own method is what runs.
+    assert policy._run_bound.func.__self__ is policy.session._sess  # type: ignore[attr-defined]
+    for obs in _observations(50, seed=3):
+        fast = policy.act(obs)
+        policy.session.run_with_iobinding(policy._binding)
+        assert fast == tuple(policy._output_row.tolist())
+        assert fast == tuple(policy.session.run(["action"], {"obs": obs[None, :]})[0][0].tolist())
+
+
 def test_loads_from_a_path(tmp_path: object) -> None:
     from pathlib import Path
 

@@ -62,6 +62,9 @@ def telemetry(received: float, **values: float) -> Telemetry:
         (10.0, telemetry(9.95), VEHICLE._replace(mode="HOLD"), Hazard.VEHICLE_NOT_READY),
         (10.0, telemetry(9.95), VEHICLE._replace(armed=False), Hazard.VEHICLE_NOT_READY),
         (10.0, telemetry(9.9), VEHICLE._replace(received=8.5), None),  # both exactly at their limits
+        # Finite values whose sum overflows are not "non-finite" (the fast finite test falls back to the exact one).
+        (10.0, telemetry(9.95, x=1.7e308, y=1.7e308), VEHICLE, None),
+        (10.0, telemetry(9.95, x=1.7e308, y=-math.inf), VEHICLE, Hazard.NONFINITE_TELEMETRY),
     ],
 )
 def test_monitor_rules(now: float, sample: Telemetry | None, vehicle: VehicleStatus | None, hazard: Hazard | None) -> None:
