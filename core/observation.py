@@ -57,7 +57,7 @@ def observe(
         isinstance(x, float) and isinstance(y, float) and isinstance(psi, float) and isinstance(v, float)
         and isinstance(omega, float) and isinstance(gx, float) and isinstance(gy, float) and isinstance(gpsi, float)
     ):
-        return _observe_floats(x, y, psi, v, omega, gx, gy, gpsi)  # type: ignore[arg-type]
+        return _observe_floats(x, y, psi, v, omega, gx, gy, gpsi)
     x, y, psi, v, omega, gx, gy, gpsi = np.broadcast_arrays(
         *(np.asarray(a, dtype=np.float64) for a in (x, y, psi, v, omega, gx, gy, gpsi))
     )
