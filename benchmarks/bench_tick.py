@@ -3,37 +3,49 @@
 1. Full tick in one process, over real UDP on 127.0.0.1: a pymavlink peer sends
    LOCAL_POSITION_NED + ATTITUDE; the timed part is the link parsing them, the safety
    check, the state machine (observation + ONNX inference) and the command encoded
-   and sent. Reported with its parts (parse, inference, send), under the normal
-   scheduler and under SCHED_FIFO (as the daemon runs when permitted). Goal p99 <= 120 us.
-   Measured twice in the same run, interleaved in blocks so machine load hits both alike:
-   `before` decodes with pymavlink's parser (as the link did until it owned its decoder),
-   `after` with the link's own (runtime.wire); everything else is the same code.
+   and sent. Reported as p50 / p99 / p99.9 with its parts (parse, inference, send),
+   under the normal scheduler and under SCHED_FIFO (as the daemon runs when permitted).
+   Goal p99 <= 120 us. Measured twice in the same process, interleaved in blocks so
+   machine load hits both alike (the load average is in the figures):
+   `before` is the tick as the issue measured it: the link decoding with pymavlink's
+   parser (as it did until it owned its decoder) and each inference through
+   `InferenceSession.run_with_iobinding` (as `runtime.policy` did until it called the
+   native binding); `after` is the code as it is. The smaller Python-level savings of
+   the same work (safety's finite test, the wire's NamedTuple builds, observe's dispatch)
+   are in both, so the difference understates the change.
 2. `python -m vcrl.runtime` as its own process against the scripted autopilot: time from
    spawning it to its first command at the vehicle (goal <= 1 s) and to its first
    motion command (this one also waits for the vehicle's 1 Hz heartbeat and for
    the telemetry streams it asks for), its resident memory (goal <= 80 MB) and
-   whether any heavy stack (torch & co.) is mapped into it.
+   whether any heavy stack (torch & co.) is mapped into it; also `vcrl run --help`'s
+   wall time, the import of the daemon alone, and the resident memory as each of the
+   daemon's libraries is imported (what its memory is made of).
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
+import os
 import signal
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from vcrl.core.frames import yaw_ned_from_enu
-from vcrl.runtime.bundle import load_bundle
+from vcrl.runtime.bundle import Bundle, load_bundle
 from vcrl.runtime.daemon import build_mission
 from vcrl.runtime.link import _HANDLERS, LinkConfig, MavlinkLink, mavlink
 from vcrl.runtime.loop import ControlTick, TickTimings, realtime
 from vcrl.runtime.mission import MissionConfig, MissionState
+from vcrl.runtime.policy import Policy
 from vcrl.runtime.safety import SafetyConfig, SafetyMonitor
 from vcrl.runtime.telemetry import MonotonicClock
 
@@ -45,7 +57,9 @@ HEAVY = ("torch", "stable_baselines3", "gymnasium", "pybullet", "cvxpy", "matplo
 
 def _summary(values: list[float]) -> dict[str, float]:
     us = np.asarray(values) * 1e6
-    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max())}
+    p50, p99, p999 = np.percentile(us, [50.0, 99.0, 99.9])
+    return {"p50_us": float(p50), "p99_us": float(p99), "p99_9_us": float(p999), "max_us": float(us.max()),
+            "mean_us": float(us.mean())}
 
 
 class PymavlinkDecodeLink(MavlinkLink):
@@ -79,10 +93,24 @@ class PymavlinkDecodeLink(MavlinkLink):
 assert _HANDLERS  # the same handlers serve both links
 
 
-def _full_tick(bundle_dir: Path, ticks: int, link_class: type[MavlinkLink] = MavlinkLink) -> dict[str, Any]:
+def _public_inference(bundle: Bundle) -> Bundle:
+    """The bundle's policies running each inference through the public `run_with_iobinding` wrapper
+    (the `before` path: its per-call WebGPU capture checks included)."""
+    for policy in bundle.policies.values():
+        assert isinstance(policy, Policy)
+        policy._run_bound = functools.partial(policy.session.run_with_iobinding, policy._binding)
+    return bundle
+
+
+VARIANTS: dict[str, tuple[type[MavlinkLink], Callable[[Bundle], Bundle]]] = {
+    "before": (PymavlinkDecodeLink, _public_inference),
+    "after": (MavlinkLink, lambda bundle: bundle),
+}
+
+
+def _full_tick(bundle: Bundle, ticks: int, link_class: type[MavlinkLink] = MavlinkLink) -> dict[str, Any]:
     from pymavlink import mavutil
 
-    bundle = load_bundle(bundle_dir)
     clock = MonotonicClock()
     timings = TickTimings()
     mission = build_mission(bundle, timings, MissionConfig())
@@ -120,12 +148,11 @@ def _full_tick(bundle_dir: Path, ticks: int, link_class: type[MavlinkLink] = Mav
     link.close()
     peer.close()
     return {
-        "ticks": len(total),
-        "full_tick": _summary(total),
-        "parse_two_messages": _summary(parse),
-        "inference": timings.inference.summary().scaled(1e6),
-        "send": timings.send.summary().scaled(1e6),
-        "mission_tick_without_parse": timings.work.summary().scaled(1e6),
+        "full_tick": total,
+        "parse_two_messages": parse,
+        "inference": list(timings.inference.window()),
+        "send": list(timings.send.window()),
+        "mission_tick_without_parse": list(timings.work.window()),
         "wall_s": elapsed,
     }
 
@@ -206,16 +233,70 @@ def _decode_only(repeats: int = 2000) -> dict[str, float]:
     return {"pymavlink_us": float(np.median(before)) * 1e6, "owned_us": float(np.median(after)) * 1e6}
 
 
-def _before_after(bundle_dir: Path, ticks: int, blocks: int = 4) -> dict[str, Any]:
-    """`before` (pymavlink decode) and `after` (owned decode), alternating in blocks; the last block's
-    figures of each are reported (warm caches), with every block's p99 for the spread."""
-    out: dict[str, Any] = {"before": {}, "after": {}, "p99_by_block_us": {"before": [], "after": []}}
+def _before_after(bundle_dir: Path, ticks: int, blocks: int = 8) -> dict[str, Any]:
+    """`before` and `after` (see the module's docstring), alternating in blocks of ticks // blocks;
+    each figure pools the samples of all its blocks, and every block's p99 shows the spread."""
+    bundles = {name: prepare(load_bundle(bundle_dir)) for name, (_, prepare) in VARIANTS.items()}
+    samples: dict[str, dict[str, list[float]]] = {name: {} for name in VARIANTS}
+    by_block: dict[str, list[float]] = {name: [] for name in VARIANTS}
+    load_before = os.getloadavg()
     for _ in range(blocks):
-        for name, cls in (("before", PymavlinkDecodeLink), ("after", MavlinkLink)):
-            figures = _full_tick(bundle_dir, ticks // blocks, cls)
-            out[name] = figures
-            out["p99_by_block_us"][name].append(round(figures["full_tick"]["p99_us"], 1))
+        for name, (link_class, _) in VARIANTS.items():
+            figures = _full_tick(bundles[name], ticks // blocks, link_class)
+            by_block[name].append(round(_summary(figures["full_tick"])["p99_us"], 1))
+            for key, values in figures.items():
+                if key != "wall_s":
+                    samples[name].setdefault(key, []).extend(values)
+    out: dict[str, Any] = {name: {"ticks": len(parts["full_tick"])} | {key: _summary(values) for key, values in parts.items()}
+                           for name, parts in samples.items()}
+    out["p99_by_block_us"] = by_block
+    out["load_average_1min"] = {"start": load_before[0], "end": os.getloadavg()[0]}
+    out["side_by_side_us"] = {
+        stat: {name: round(out[name]["full_tick"][f"{stat}_us"], 1) for name in VARIANTS}
+        for stat in ("p50", "p99", "p99_9")
+    }
     return out
+
+
+def _wall(command: list[str], repeats: int = 3) -> float:
+    """Median wall time (s) of running `command` to its end."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        subprocess.run(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+_RSS_STAGES = """
+import sys
+def rss():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+out = {"python": rss()}
+for name in sys.argv[1:]:
+    __import__(name)
+    out[name] = rss()
+print(out)
+"""
+RSS_STAGES = ("numpy", "onnxruntime", "pymavlink.dialects.v20.common", "vcrl.runtime.bundle", "vcrl.runtime.daemon")
+"""The daemon's libraries in import order: the resident memory after each says what its memory is made of."""
+
+
+def _startup() -> dict[str, Any]:
+    import ast
+
+    out = subprocess.run([sys.executable, "-c", _RSS_STAGES, *RSS_STAGES], cwd=ROOT, capture_output=True, text=True,
+                         check=True)
+    stages = ast.literal_eval(out.stdout.strip())
+    names = list(stages)
+    return {
+        "cli_run_help_s": _wall([sys.executable, "-m", "vcrl.core.cli", "run", "--help"]),
+        "import_daemon_s": _wall([sys.executable, "-c", "import vcrl.runtime.daemon"]),
+        "rss_mb_after_import": stages,
+        "rss_mb_added_by": {name: round(stages[name] - stages[prev], 1) for prev, name in itertools.pairwise(names)},
+    }
 
 
 def run(quick: bool) -> dict[str, Any]:
@@ -234,11 +315,13 @@ def run(quick: bool) -> dict[str, Any]:
             if scheduling.startswith("SCHED_FIFO"):
                 figures["in_process_fifo"] = _before_after(bundle_dir, ticks)
         figures["daemon_process"] = _daemon_process(bundle_dir)
+        figures["startup"] = _startup()
     pair = figures.get("in_process_fifo", figures["in_process_normal_scheduling"])
     tick = pair["after"]["full_tick"]
     daemon = figures["daemon_process"]
     figures["goals"] = {
         "full_tick_p99_le_120us": tick["p99_us"] <= 120.0,
+        "full_tick_p99_measured_under": "SCHED_FIFO" if "in_process_fifo" in figures else "normal scheduling",
         "full_tick_p99_before_us": pair["before"]["full_tick"]["p99_us"],
         "full_tick_p99_after_us": tick["p99_us"],
         "start_to_first_command_le_1s": daemon["start_to_first_command_s"] is not None

@@ -78,10 +78,14 @@ class TimingStats:
         if value > self._max:
             self._max = value
 
+    def window(self) -> npt.NDArray[np.float64]:
+        """The newest samples (at most `capacity`), in no particular order."""
+        return self._samples[: min(self._count, self._samples.shape[0])]
+
     def summary(self) -> Summary:
         if self._count == 0:
             return Summary(0, math.nan, math.nan, math.nan, math.nan)
-        window = self._samples[: min(self._count, self._samples.shape[0])]
+        window = self.window()
         p50, p99 = np.percentile(window, [50.0, 99.0])
         return Summary(self._count, float(p50), float(p99), self._max, self._total / self._count)
 
