@@ -16,13 +16,14 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
-
-import yaml
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from vcrl.core.errors import ConfigError
 from vcrl.core.jsonio import brief
 from vcrl.core.regions import PoseRegion, wrap_angle
+
+if TYPE_CHECKING:
+    from types import ModuleType
 
 MISSION_SCHEMA = "vcrl.mission/1"
 
@@ -313,8 +314,13 @@ MAX_YAML_DEPTH = 32
 """Deepest nesting of mappings and lists accepted in a mission file (the schema needs 5)."""
 
 
-_LOADER: Any = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-"""libyaml's parser when PyYAML has it (ten times faster on a 5,000-subtask mission), else PyYAML's."""
+def _yaml() -> tuple[ModuleType, Any]:
+    """PyYAML and its loader: libyaml's parser when PyYAML has it (ten times faster on a 5,000-subtask
+    mission), else PyYAML's. Imported when a mission file is read, not with this module: the daemon
+    reads only bundles (JSON) and so never loads PyYAML."""
+    import yaml
+
+    return yaml, getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 def _check_events(text: str) -> None:
@@ -324,8 +330,9 @@ def _check_events(text: str) -> None:
     exponentially when expanded (an "alias bomb"), and a mission file never needs them.
     The depth limit keeps the tree far from the interpreter's recursion limit.
     """
+    yaml, loader = _yaml()
     depth = 0
-    for event in yaml.parse(text, Loader=_LOADER):
+    for event in yaml.parse(text, Loader=loader):
         mark: Any = event.start_mark
         if isinstance(event, yaml.AliasEvent):
             problem = f"alias *{event.anchor} (YAML anchors and aliases are not allowed in a mission file)"
@@ -359,9 +366,10 @@ def read_mission_yaml(path: Path) -> object:
         column = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
         msg = f"{path}: not UTF-8 text: byte {data[exc.start]:#04x} at line {line}, column {column}"
         raise ConfigError(msg) from exc
+    yaml, loader = _yaml()
     try:
         _check_events(text)
-        return yaml.load(text, Loader=_LOADER)  # a safe loader; aliases refused above
+        return yaml.load(text, Loader=loader)  # a safe loader; aliases refused above
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
