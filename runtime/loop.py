@@ -36,6 +36,9 @@ LOCKSTEP_EPSILON = 1e-6
 LOCKSTEP_SILENCE = 5.0
 """Wall seconds without a time beacon after which the lockstep clock runs free on the wall clock
 (the vehicle is gone or hung: the stale and link-loss checks must still fire)."""
+LOCKSTEP_IDLE = 0.1
+"""Longest wall wait for a beacon before the silence is checked again: a vehicle slower than the
+control period (a loaded machine) then costs no extra wake-ups, and the silence is still timed to 0.1 s."""
 
 
 class Summary(NamedTuple):
@@ -199,7 +202,8 @@ class LockstepLoop(FixedRateLoop):
     deadline; a beacon that brings no deadline is answered at once, so the vehicle may run
     at any control rate. Beacons are whole nanoseconds and deadlines floats: a deadline
     counts as reached `LOCKSTEP_EPSILON` early. After `silence` wall seconds without a new
-    beacon the clock runs free (counted in `free_runs`).
+    beacon the clock runs free (counted in `free_runs`). `wakes` counts the returns from `idle`: one
+    per tick when the vehicle sends each period's messages with its beacon (`sil.vehicle` does).
     """
 
     def __init__(
@@ -218,6 +222,7 @@ class LockstepLoop(FixedRateLoop):
         self.silence = silence
         self._wall = wall
         self.free_runs = 0
+        self.wakes = 0
 
     def wait(self) -> TickTime:
         self.peer.tick_done()
@@ -226,7 +231,8 @@ class LockstepLoop(FixedRateLoop):
         due = deadline - LOCKSTEP_EPSILON
         heard, heard_at = self.peer.beacon(), self._wall()
         while (now := self.clock.now()) < due:
-            self._idle(self.period)
+            self._idle(min(self.silence, LOCKSTEP_IDLE))
+            self.wakes += 1
             beacon = self.peer.beacon()
             if beacon != heard:
                 heard, heard_at = beacon, self._wall()
@@ -239,7 +245,8 @@ class LockstepLoop(FixedRateLoop):
 
     def stats(self) -> dict[str, object]:
         return {**super().stats(), "clock": "vehicle", "beacons": self.vehicle_clock.beacons,
-                "free_runs": self.free_runs}
+                "free_runs": self.free_runs, "wakes": self.wakes,
+                "wakes_per_tick": self.wakes / self.ticks if self.ticks else None}
 
 
 @contextlib.contextmanager

@@ -163,6 +163,9 @@ def test_lockstep_ticks_once_per_beacon_and_answers_each_after_its_tick() -> Non
     assert [n for n, _ in ticks] == list(range(6))
     assert [t for _, t in ticks][1:] == [k * period_ns * 1e-9 for k in range(1, 6)]
     assert loop.missed == loop.late == loop.free_runs == 0
+    # One wake per beacon: the one at time 0 (tick 0's, which ran without waiting) and one per later tick.
+    assert loop.wakes == peer.idles == 6
+    assert loop.stats()["wakes_per_tick"] == 1.0
 
 
 def test_lockstep_answers_at_once_a_beacon_that_brings_no_deadline() -> None:
@@ -174,6 +177,7 @@ def test_lockstep_answers_at_once_a_beacon_that_brings_no_deadline() -> None:
     loop.wait()
     assert loop.wait().number == 1 and peer.answered == [0.00625]
     assert loop.wait().number == 2 and peer.answered == pytest.approx([0.00625, 0.0125, 0.01875])
+    assert loop.wakes == 4, "a beacon between deadlines costs a wake of its own"
 
 
 def test_lockstep_runs_free_when_the_vehicle_falls_silent() -> None:
