@@ -386,7 +386,9 @@ def _median_time(action: Callable[[], object], repeats: int = COST_REPEATS) -> f
         start = time.perf_counter()
         action()
         times.append(time.perf_counter() - start)
-    return float(np.median(times))
+    # Not np.median: its NaN check imports numpy.ma, 0.1 s and memory in every daemon's start.
+    ordered, middle = sorted(times), len(times) // 2
+    return ordered[middle] if len(times) % 2 else (ordered[middle - 1] + ordered[middle]) / 2.0
 
 
 def measure_tick_cost(manifest: Manifest, policies: Mapping[str, Policy]) -> TickCost:
