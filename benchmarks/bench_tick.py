@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import json
 import math
 import os
 import signal
@@ -275,12 +276,15 @@ def rss():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
 out = {"python": rss()}
+from vcrl.runtime.run_cli import lean_pymavlink
+lean_pymavlink()  # as the daemon's process does
 for name in sys.argv[1:]:
     __import__(name)
     out[name] = rss()
 print(out)
 """
-RSS_STAGES = ("numpy", "onnxruntime", "pymavlink.dialects.v20.common", "vcrl.runtime.bundle", "vcrl.runtime.daemon")
+RSS_STAGES = ("numpy", "onnxruntime", "pymavlink.dialects.v20.common", "pymavlink.mavutil", "vcrl.runtime.bundle",
+              "vcrl.runtime.daemon")
 """The daemon's libraries in import order: the resident memory after each says what its memory is made of."""
 
 
@@ -291,12 +295,40 @@ def _startup() -> dict[str, Any]:
                          check=True)
     stages = ast.literal_eval(out.stdout.strip())
     names = list(stages)
+    sources = [*ROOT.glob("core/*.py"), *ROOT.glob("runtime/*.py")]
+    cached = [path for path in sources if any((path.parent / "__pycache__").glob(f"{path.stem}.*.pyc"))]
     return {
+        # Without its bytecode cache (PYTHONDONTWRITEBYTECODE and a fresh tree) every start compiles
+        # the sources again: core.manifest and core.mission alone take about 85 ms then.
+        "bytecode_cached_modules": f"{len(cached)} of {len(sources)} (core, runtime)",
         "cli_run_help_s": _wall([sys.executable, "-m", "vcrl.core.cli", "run", "--help"]),
-        "import_daemon_s": _wall([sys.executable, "-c", "import vcrl.runtime.daemon"]),
+        "import_daemon_s": _wall([sys.executable, "-c", "from vcrl.runtime.run_cli import lean_pymavlink; "
+                                  "lean_pymavlink(); import vcrl.runtime.daemon"]),
         "rss_mb_after_import": stages,
         "rss_mb_added_by": {name: round(stages[name] - stages[prev], 1) for prev, name in itertools.pairwise(names)},
     }
+
+
+def _lockstep_wakes(tmp: Path) -> dict[str, Any] | None:
+    """A lockstep SIL flight (`vcrl sil`, the short two-subtask mission): how often the daemon woke per tick
+    (once is the goal: the vehicle sends each period's messages with its beacon). None without the sil extra."""
+    import importlib.util
+
+    if importlib.util.find_spec("pybullet") is None:
+        return None
+    from tests.fixtures.bundles import make_test_bundle
+    from tests.sil.conftest import SHORT_MISSION_YAML
+
+    mission = tmp / "sil-short.yaml"
+    mission.write_text(SHORT_MISSION_YAML, encoding="utf-8")
+    bundle = make_test_bundle(tmp / "two", mission, ["s0", "s1"])
+    started = time.perf_counter()
+    out = subprocess.run([sys.executable, "-m", "vcrl.core.cli", "sil", str(bundle), "--mission", str(mission), "--seed",
+                          "5", "--out", str(tmp / "sil"), "--json"], cwd=ROOT, capture_output=True, text=True, check=True)
+    (flight,) = json.loads(out.stdout)["runs"]
+    loop = flight["ticks"]["loop"]
+    return {"outcome": flight["outcome"], "ticks": loop["ticks"], "wakes": loop.get("wakes"),
+            "wakes_per_tick": loop.get("wakes_per_tick"), "wall_s": time.perf_counter() - started}
 
 
 def run(quick: bool) -> dict[str, Any]:
@@ -316,6 +348,7 @@ def run(quick: bool) -> dict[str, Any]:
                 figures["in_process_fifo"] = _before_after(bundle_dir, ticks)
         figures["daemon_process"] = _daemon_process(bundle_dir)
         figures["startup"] = _startup()
+        figures["lockstep_sil"] = _lockstep_wakes(Path(tmp))
     pair = figures.get("in_process_fifo", figures["in_process_normal_scheduling"])
     tick = pair["after"]["full_tick"]
     daemon = figures["daemon_process"]
