@@ -54,8 +54,9 @@ def _bound_run(session: ort.InferenceSession, binding: ort.IOBinding) -> Callabl
 
     `InferenceSession.run_with_iobinding` checks for WebGPU graph capture on every call
     (two extra calls into the C++ session) before it runs the native binding; with the
-    CPU provider that check never applies, and skipping it cut about 1.8 us of the
-    7.5 us run on this VM (benchmarks/bench_tick.py). Its native objects are private
+    CPU provider that check never applies. Skipping it: 5.7 instead of 7.5 us per run of
+    the test bundle's model on this VM, warm (the `inference` figures of
+    benchmarks/bench_tick.py compare the two in the tick). Its native objects are private
     attributes, so when an onnxruntime lacks them the public method is used.
     """
     native_session = getattr(session, "_sess", None)
