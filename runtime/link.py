@@ -40,6 +40,7 @@ import math
 import os
 import select
 import struct
+import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -47,6 +48,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 from typing import Any, NamedTuple
+
+from pymavlink.dialects.v20 import common as _common
 
 from vcrl.core.errors import ConfigError, RuntimeFault
 from vcrl.core.frames import (
@@ -80,14 +83,16 @@ from vcrl.runtime.wire import (
     parse,
 )
 
-# MAVLink 2 framing (signing needs it) must be chosen before pymavlink builds its dialect.
+# MAVLink 2 framing (signing needs it) for any pymavlink connection of this process (tests' and SIL peers)
+# must be chosen before mavutil builds its dialect; the link itself needs only the common dialect's numbers.
+# mavutil is not imported here: it costs the daemon 2.7 MB and about 50 ms (ssl, xml, curses) for one
+# mode-name function, which `mode_name` replaces for the two profiles.
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
+_mavutil: Any = sys.modules.get("pymavlink.mavutil")
+if _mavutil is not None and _mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier without MAVLINK20
+    _mavutil.set_dialect(_mavutil.current_dialect)
 
-if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier in this process without MAVLINK20
-    mavutil.set_dialect(mavutil.current_dialect)
-
-mavlink: Any = mavutil.mavlink
+mavlink: Any = _common
 
 COMPANION_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 ARDUPILOT_ROVER_GUIDED = 15
@@ -230,6 +235,31 @@ def quaternion_yaw(q: tuple[float, float, float, float]) -> float:
     if not (math.isfinite(norm) and abs(norm - 1.0) <= UNIT_QUATERNION_TOLERANCE):
         return math.nan
     return math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+ROVER_MODES = {
+    0: "MANUAL", 1: "ACRO", 2: "LEARNING", 3: "STEERING", 4: "HOLD", 5: "LOITER", 6: "FOLLOW", 7: "SIMPLE", 8: "DOCK",
+    9: "CIRCLE", 10: "AUTO", 11: "RTL", 12: "SMART_RTL", 15: "GUIDED", 16: "INITIALISING",
+}
+"""ArduPilot Rover's custom_mode numbers (boats too), as pymavlink's mavutil names them."""
+PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED", 8: "RATTITUDE"}
+PX4_AUTO_SUB_MODES = {2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND", 7: "RTGS", 8: "FOLLOWME"}
+"""PX4's custom main modes (bits 16-23 of custom_mode) and the sub-modes of AUTO (main mode 4, bits 24-31)."""
+
+
+def mode_name(msg: Heartbeat) -> str:
+    """The flight mode of a HEARTBEAT, named as pymavlink's `mavutil.mode_string_v10` names it for PX4 and
+    for ArduPilot's ground vehicles (the only ones the link accepts)."""
+    if msg.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        main, sub = (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF
+        if main == PX4_MAIN_MODE_AUTO:
+            return PX4_AUTO_SUB_MODES.get(sub, "UNKNOWN")
+        return PX4_MAIN_MODES.get(main, "UNKNOWN")
+    if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return f"Mode(0x{msg.base_mode:08x})"
+    if msg.type in GROUND_VEHICLE_TYPES and msg.custom_mode in ROVER_MODES:
+        return ROVER_MODES[msg.custom_mode]
+    return f"Mode({msg.custom_mode})"
 
 
 class _Position(NamedTuple):
@@ -528,7 +558,7 @@ class MavlinkLink:
         first = self._vehicle is None
         self._vehicle = VehicleStatus(
             received=now,
-            mode=mavutil.mode_string_v10(msg),
+            mode=mode_name(msg),
             armed=bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
             system_id=self.config.system_id,
             component_id=self.config.autopilot_component,

@@ -425,3 +425,25 @@ def test_an_answer_at_time_zero_is_not_mistaken_for_a_request(peer: AutopilotPee
     answer = recv(peer, "TIMESYNC")
     assert answer.tc1 != 0 and answer.ts1 == 0
     link.close()
+
+
+def test_mode_names_are_pymavlinks_for_both_profiles() -> None:
+    """`mode_name` stands in for mavutil.mode_string_v10 (the daemon does not import mavutil): same names."""
+    import itertools
+
+    from pymavlink import mavutil
+
+    from vcrl.runtime.link import mode_name
+    from vcrl.runtime.wire import Heartbeat
+
+    types = (mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_TYPE_SURFACE_BOAT)
+    ardupilot = itertools.product(types, [mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA], [0, 1, 129, 128 | 1], range(20))
+    px4_modes = [(sub << 24) | (main << 16) for main in range(10) for sub in range(10)]
+    px4 = itertools.product(types, [mavlink.MAV_AUTOPILOT_PX4], [0, 1, 129], px4_modes)
+    checked = 0
+    for kind, autopilot, base_mode, custom_mode in itertools.chain(ardupilot, px4):
+        msg = Heartbeat(kind, autopilot, base_mode, custom_mode, 4)
+        assert mode_name(msg) == mavutil.mode_string_v10(msg), msg
+        checked += 1
+    assert checked > 300
+    assert mode_name(Heartbeat(10, 3, 129, 15, 4)) == "GUIDED" and mode_name(Heartbeat(10, 12, 1, 6 << 16, 4)) == "OFFBOARD"
