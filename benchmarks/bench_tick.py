@@ -283,8 +283,7 @@ for name in sys.argv[1:]:
     out[name] = rss()
 print(out)
 """
-RSS_STAGES = ("numpy", "onnxruntime", "pymavlink.dialects.v20.common", "pymavlink.mavutil", "vcrl.runtime.bundle",
-              "vcrl.runtime.daemon")
+RSS_STAGES = ("numpy", "onnxruntime", "pymavlink.dialects.v20.common", "vcrl.runtime.bundle", "vcrl.runtime.daemon")
 """The daemon's libraries in import order: the resident memory after each says what its memory is made of."""
 
 

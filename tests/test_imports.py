@@ -60,3 +60,27 @@ def test_help_works_without_heavy_stacks(argv: list[str]) -> None:
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "usage: vcrl" in out.stdout
+
+
+DAEMON_START = """
+import json, sys
+before = set(sys.modules)
+from vcrl.runtime.run_cli import lean_pymavlink
+lean_pymavlink()
+import vcrl.runtime.daemon
+from vcrl.runtime.bundle import load_bundle
+load_bundle({bundle!r})
+print(json.dumps(sorted(m for m in {unneeded!r} if m in sys.modules and m not in before)))
+"""
+UNNEEDED_AT_START = ("yaml", "importlib.metadata", "pymavlink.mavutil", "numpy.ma", "ssl", "email")
+"""What a daemon's start has no use for, each measured at megabytes or tens of milliseconds."""
+
+
+def test_the_daemon_starts_without_what_it_does_not_use(tmp_path: Path) -> None:
+    sys.path.insert(0, str(ROOT))
+    from tests.fixtures.bundles import make_test_bundle
+
+    bundle = make_test_bundle(tmp_path / "bundle", subtask_ids=["c0"])
+    code = DAEMON_START.format(bundle=str(bundle), unneeded=UNNEEDED_AT_START)
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout) == []
