@@ -190,7 +190,7 @@ class Heartbeat(NamedTuple):
     system_status: int
 
     @staticmethod
-    def get_type() -> str:  # mavutil.mode_string_v10 asks
+    def get_type() -> str:  # mavutil.mode_string_v10 asks (tests hold link.mode_name to it)
         return "HEARTBEAT"
 
 
