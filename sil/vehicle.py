@@ -17,8 +17,7 @@ closed-loop runs with the daemon use speedup 1, and a starved process is a real 
 
 Lockstep (`lockstep_hz`, the daemon's control rate, with `vcrl run --clock vehicle`):
 the vehicle's time reaches the daemon over the same UDP socket as a MAVLink TIMESYNC
-request (tc1 = 0, ts1 = vehicle time in ns) at every control period, in one datagram after
-the frames the vehicle sent the daemon during that period (so the daemon wakes once per tick), and the vehicle
+request (tc1 = 0, ts1 = vehicle time in ns) at every control period, and the vehicle
 steps no further until the daemon's answer (TIMESYNC, ts1 echoed), which the daemon
 sends once the tick of that period and everything it sent are done. It does not step
 before the peer is heard at all. A beacon unanswered for `LOCKSTEP_RETRY` wall seconds
@@ -240,10 +239,6 @@ class Vehicle:
         self._locked = config.lockstep_hz is not None
         """Waiting for answers (False once the daemon counts as gone, until it answers again)."""
         self._inbox: list[tuple[bytes, tuple[str, int]]] = []
-        self._outbox: list[bytes] = []
-        """Lockstep: the daemon's datagrams of this control period, sent with its next beacon. The daemon's
-        clock stands still between beacons, so they mean the same then as at once; together they wake it
-        once per tick instead of for each message and again for the beacon."""
         self._pause: tuple[float | None, str | None] | None = None
         self.paused = False
         """Held still by a control `pause` until `resume`."""
@@ -439,10 +434,11 @@ class Vehicle:
         for datagram in self.to_runtime.due(t):
             if self._peer is None:
                 self.to_runtime.lost += 1  # nobody to send to yet (listening, no peer heard)
-            elif self._locked and self._steps_per_tick is not None:
-                self._outbox.append(datagram)
-            else:
-                self._send_runtime(datagram)
+                continue
+            try:
+                self._sock.sendto(datagram, self._peer)
+            except OSError:
+                self.to_runtime.lost += 1
         self._watch_world(t, truth)
         if logging:
             assert truth is not None
@@ -468,21 +464,12 @@ class Vehicle:
     # -- lockstep ------------------------------------------------------------------------
     def _lockstep(self, t: float) -> None:
         """Send the time beacon of this control period and wait for the daemon's answer (bounded)."""
-        pending, self._outbox = self._outbox, []
         if self._peer is None or self.lockstep.released:
-            for datagram in pending:
-                self._send_runtime(datagram)
             return
         ns = self.world.steps * 1_000_000_000 // round(self.config.physics_hz)
         beacon = self.autopilot.timesync_request(ns)
         self.lockstep.beacons += 1
-        # The period's frames and then its beacon in one datagram: the beacon cannot overtake them, and the
-        # daemon wakes once for all (sent one by one, it woke for the first before the rest had arrived).
-        # Lockstep only: in real time every frame is a datagram of its own, as ArduPilot sends them.
-        try:
-            self._sock.sendto(b"".join(pending) + beacon, self._peer)
-        except OSError:
-            self.to_runtime.lost += len(pending)
+        self._send_clock(beacon)
         if not self._locked:
             self._inbox.extend(self._receive_link(ns))
             return
@@ -533,13 +520,6 @@ class Vehicle:
                     self._control_request(request, address, t)
         self._pause = None
         self.paused = False
-
-    def _send_runtime(self, datagram: bytes) -> None:
-        assert self._peer is not None
-        try:
-            self._sock.sendto(datagram, self._peer)
-        except OSError:
-            self.to_runtime.lost += 1
 
     def _send_clock(self, datagram: bytes) -> None:
         assert self._peer is not None

@@ -88,32 +88,6 @@ def test_an_unanswered_beacon_is_sent_again_and_a_silent_daemon_is_given_up_on(s
     assert "lockstep_lost" in events and "lockstep_regained" in events
 
 
-@pytest.mark.timeout(60)
-def test_a_period_s_messages_reach_the_peer_with_its_beacon_in_one_datagram(start_vehicle, manual) -> None:
-    vehicle: VehicleProcess = start_vehicle("--lockstep-hz", "80", "--speedup", "max", "--lockstep-timeout", "30")
-    peer = manual(vehicle)
-    periods = 200  # 2.5 s of vehicle time: heartbeats at 1 Hz among the beacons
-    for k in range(periods):
-        peer.wait_for("TIMESYNC", lambda m, k=k: m.tc1 == 0 and m.ts1 == k * PERIOD_NS)
-        _answer(peer, k * PERIOD_NS)
-    peer.wait_for("TIMESYNC", lambda m: m.tc1 == 0 and m.ts1 == periods * PERIOD_NS)
-    time.sleep(0.2)  # held at the unanswered beacon: only its repeats may still come
-    counts = list(peer.frames_per_datagram)
-    messages = [m for _, m in peer._messages]
-    datagrams, start = [], 0
-    for n in counts:
-        if start + n > len(messages):
-            break
-        datagrams.append(messages[start : start + n])
-        start += n
-    carrying = [d for d in datagrams[1:] if any(m.get_type() != "TIMESYNC" for m in d)]
-    assert len(carrying) >= 2, "the vehicle's heartbeats came"
-    # The daemon wakes once per tick: what the vehicle sent in a period arrives together with the beacon that ends it.
-    assert all(d[-1].get_type() == "TIMESYNC" and d[-1].tc1 == 0 for d in carrying), [
-        [m.get_type() for m in d] for d in carrying]
-    vehicle.stop()
-
-
 def _cmd_vel(record: Path) -> list[tuple[int, bytes]]:
     """The record's /cmd_vel as it is stored: (log time ns, CDR bytes) per message."""
     from rosbags.rosbag2 import Reader

@@ -86,7 +86,7 @@ def test_streams_are_one_hz_until_asked_then_forty_hz_is_the_cap(start_vehicle, 
     )
 
 
-def test_frames_come_one_per_datagram_but_a_lockstep_period_s_with_its_beacon(start_vehicle, companion) -> None:
+def test_position_and_attitude_come_in_separate_datagrams(start_vehicle, companion) -> None:
     vehicle = start_vehicle(*FAST)
     peer = companion(vehicle)
     peer.wait_for("HEARTBEAT")
@@ -94,15 +94,7 @@ def test_frames_come_one_per_datagram_but_a_lockstep_period_s_with_its_beacon(st
     assert peer.set_interval(ATTITUDE, 40.0) == mavlink.MAV_RESULT_ACCEPTED
     vehicle_sleep(vehicle, 1.0)
     assert len(peer.received("ATTITUDE")) > 30 and len(peer.received("LOCAL_POSITION_NED")) > 30
-    # One frame per datagram, as ArduPilot sends them; in lockstep the frames of a control period travel in
-    # one datagram with the beacon that ends it (the daemon wakes once per tick).
-    counts = list(peer.frames_per_datagram)[:-1]  # the newest may still be going into the message list
-    messages = [m for _, m in peer._messages][: sum(counts)]
-    ends = list(itertools.accumulate(counts))
-    assert all(messages[end - 1].get_type() == "TIMESYNC" for end, n in zip(ends, counts, strict=True) if n > 1)
-    assert max(counts) > 1 and all(
-        m.get_type() != "TIMESYNC" for end, n in zip(ends, counts, strict=True) if n > 1
-        for m in messages[end - n : end - 1]), "a beacon only ever ends a datagram"
+    assert set(peer.frames_per_datagram) == {1}, "one MAVLink frame per datagram, as ArduPilot sends them"
 
 
 def test_odometry_is_not_an_ardupilot_message(start_vehicle, companion) -> None:
