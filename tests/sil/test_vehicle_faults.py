@@ -36,7 +36,10 @@ def _driving(start_vehicle, companion, *args: str):
 
 
 def _stamps(peer, kind: str, start: float, end: float) -> list:
-    return [m for m in peer.received(kind) if start <= m.time_boot_ms / 1000.0 < end]
+    """Messages stamped in [start, end) s, taken in the whole milliseconds inside the window:
+    time_boot_ms truncates, so a message sent just after `end` can carry a stamp just before it."""
+    first, stop = math.ceil(start * 1000.0), math.floor(end * 1000.0)
+    return [m for m in peer.received(kind) if first <= m.time_boot_ms < stop]
 
 
 def test_freeze_stops_state_streams_and_the_stop_latency_is_measured(start_vehicle, companion) -> None:
