@@ -586,10 +586,31 @@ def assess_record(
             else []
         )
     stamps = track.stamps_ns("header" if clock == "header" else "receive")
+    return trace_of_poses(path, course, stamps, track.x, track.y, track.psi, track.v, track.omega, events_text,
+                          warnings, align=align, motion=motion)
+
+
+def trace_of_poses(
+    path: str,
+    course: Course,
+    stamps: npt.NDArray[np.int64],
+    x: F64,
+    y: F64,
+    psi: F64,
+    v: F64,
+    omega: F64,
+    events_text: Sequence[tuple[int, str]],
+    warnings: list[str],
+    *,
+    align: str = "none",
+    motion: Motion = DEFAULT_MOTION,
+) -> RecordTrace:
+    """The trace of one record's odometry (stamps in ns, in bag order; at least one) and its events
+    topic ((log time ns, JSON text), empty when not used): what `assess_record` gives once it has read them."""
     order = np.argsort(stamps, kind="stable")
     origin_ns = int(stamps[order[0]])
     t = np.asarray(stamps[order] - origin_ns, dtype=np.float64) / 1e9
-    poses = Poses(t, track.x[order], track.y[order], track.psi[order], track.v[order], track.omega[order])
+    poses = Poses(t, x[order], y[order], psi[order], v[order], omega[order])
     if align == "first-pose":
         poses, warning = align_first_pose(poses, course.initial, path)
         if warning is not None:

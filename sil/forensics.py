@@ -132,10 +132,13 @@ def _ms(seconds: float | None) -> float | None:
     return None if seconds is None else seconds * 1e3
 
 
-def read_checked_record(path: Path, killed: bool, summary: Json | None, events: list[Json]) -> tuple[Any, Json]:
-    """The record read back (recovered first after kill -9) and what its check found."""
+def read_checked_record(path: Path, killed: bool, summary: Json | None, events: list[Json],
+                        course: Any = None) -> tuple[Any, Json, Any]:
+    """The record read back (recovered first after kill -9), what its check found, and given the
+    `sil.assess.Course`, its trace (None without one or without poses), all from one reading."""
     from vcrl.core.errors import VcrlError
-    from vcrl.runtime.record import read_record, recover
+    from vcrl.runtime.record import recover
+    from vcrl.sil.flightrecord import read_flight_record, read_record_and_trace
 
     info: Json = {"path": str(path), "readable": False, "recovered": False, "complete": False, "problems": []}
     problems: list[str] = info["problems"]
@@ -144,10 +147,10 @@ def read_checked_record(path: Path, killed: bool, summary: Json | None, events: 
             report = recover(path)
             info["recovered"] = not report.already_complete
             info["recovery"] = {"messages": dict(report.messages), "discarded_bytes": report.discarded_bytes}
-        record = read_record(path)
+        record, trace = (read_flight_record(path), None) if course is None else read_record_and_trace(path, course)
     except (VcrlError, OSError, ValueError) as exc:
         problems.append(f"unreadable: {exc}")
-        return None, info
+        return None, info, None
     info["readable"] = True
     info["messages"] = {"odom": len(record.odom), "cmd_vel": len(record.commands), "events": len(record.events),
                         "diagnostics": len(record.diagnostics)}
@@ -155,7 +158,7 @@ def read_checked_record(path: Path, killed: bool, summary: Json | None, events: 
     if not killed:
         problems.extend(check_record(record, summary, events))
     info["complete"] = not killed and not problems
-    return record, info
+    return record, info, trace
 
 
 def check_record(record: Any, summary: Json | None, events: Sequence[Json]) -> list[str]:

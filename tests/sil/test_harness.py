@@ -220,6 +220,17 @@ def test_the_record_of_a_sil_run_is_readable_and_complete(fly, short_bundles: di
     assert [(a["subtask"], a["outcome"]) for a in run.attempts] == [("s0", "success"), ("s1", "success")]
     moving = [d for d in record.diagnostics if d["command"] != [0.0, 0.0]]
     assert moving and all(d["state"] == "executing" and d["obs_age"] <= 0.1 for d in moving)
+    # The harness read it in one pass (sil.flightrecord): the same record and trace as the rosbags readers give.
+    from tests.sil.test_flightrecord import assert_same_trace
+    from vcrl.runtime.bundle import load_bundle
+    from vcrl.sil.assess import Course, assess_record
+    from vcrl.sil.flightrecord import _decode, read_record_and_trace
+
+    course = Course.from_bundle(load_bundle(short_bundles["two"]))
+    assert _decode(Path(run.paths["record"])) is not None
+    fast, trace = read_record_and_trace(run.paths["record"], course)
+    assert fast == record and trace is not None
+    assert_same_trace(trace, assess_record(run.paths["record"], course))
 
 
 @pytest.mark.timeout(60)
