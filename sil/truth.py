@@ -23,6 +23,9 @@ from vcrl.sil.errors import SilError
 
 FLUSH_EVERY = 50
 """Lines between flushes: a SIGKILLed vehicle loses at most this many."""
+_ENCODER = json.JSONEncoder(allow_nan=False)
+"""`json.dumps(record, allow_nan=False)` builds an encoder per call (a sixth of a line's cost); one made once
+writes the same bytes."""
 
 
 class TruthLog:
@@ -35,9 +38,9 @@ class TruthLog:
     def write(self, record_type: str, /, **fields: Any) -> None:
         record = {"type": record_type, **fields}
         try:  # nearly every record is finite: encoded as it is, the same bytes without a copy of the tree
-            line = json.dumps(record, allow_nan=False)
+            line = _ENCODER.encode(record)
         except ValueError:
-            line = json.dumps(json_safe(record), allow_nan=False)
+            line = _ENCODER.encode(json_safe(record))
         self._file.write(line + "\n")
         self._pending += 1
         # Events are rare and what a harness polls for: out at once; states and commands in batches.
