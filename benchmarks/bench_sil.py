@@ -20,7 +20,8 @@ real-time margin (physics step cost against its 4.17 ms budget); latency from
 telemetry arriving at the daemon to the command arriving back at the vehicle; and the
 fault matrix in lockstep: the stop latency per fault class in simulated time (goal <= 100 ms
 for freeze, stuck, nan; full also runs it in real time), with freeze and stuck (whose latency the stale limit sets) rerun at a 75 ms stale
-limit side by side with the daemon's default 100 ms (ratio reported). Quick runs the matrix's cases that end at
+limit side by side with the daemon's default 100 ms (ratio reported); and the harness's read-back
+of the two-at-once batch's records, the rosbags readers beside the one-pass reader (ratio). Quick runs the matrix's cases that end at
 the fault; full runs all eight.
 """
 
@@ -150,6 +151,40 @@ def _throughput(report: Any, cost: Batch, jobs: int) -> dict[str, Any]:
             "system_faults": len(report.system_faults())}
 
 
+def _readback(report: Any, rounds: int = 3) -> dict[str, Any] | None:
+    """The harness's read-back of a batch's records (the record and its trace, as `sil.harness`
+    assesses a run): the two rosbags readers it used before (`runtime.record.read_record`, then
+    `sil.assess.assess_record`) beside `sil.flightrecord`'s one pass, CPU seconds per record
+    (median, the two alternated record by record, each warmed once first)."""
+    from vcrl.runtime.bundle import load_bundle
+    from vcrl.runtime.record import read_record
+    from vcrl.sil.assess import Course, assess_record
+    from vcrl.sil.flightrecord import read_record_and_trace
+
+    records = [Path(run.record["path"]) for run in report.runs if run.record.get("readable")]
+    if not records:
+        return None
+    course = Course.from_bundle(load_bundle(report.config.bundle))
+    readers = {
+        "rosbags": lambda path: (read_record(path), assess_record(str(path), course)),
+        "one_pass": lambda path: read_record_and_trace(path, course),
+    }
+    for reader in readers.values():
+        reader(records[0])
+    load_before = os.getloadavg()[0]
+    cpu: dict[str, list[float]] = {name: [] for name in readers}
+    for k in range(rounds):
+        for path in records:
+            for name in sorted(readers, reverse=k % 2 == 1):
+                began = time.process_time()
+                readers[name](path)
+                cpu[name].append(time.process_time() - began)
+    rosbags, one_pass = statistics.median(cpu["rosbags"]), statistics.median(cpu["one_pass"])
+    return {"records": len(records), "samples": len(cpu["rosbags"]), "rosbags_cpu_s": rosbags, "one_pass_cpu_s": one_pass,
+            "ratio_one_pass_to_rosbags": one_pass / rosbags if rosbags > 0 else None,
+            "load_average": [load_before, os.getloadavg()[0]]}
+
+
 def run(quick: bool) -> dict[str, Any]:
     from vcrl.sil import faultplan
 
@@ -160,6 +195,7 @@ def run(quick: bool) -> dict[str, Any]:
         # time (the wall clock, as on the robot) in the same benchmark run, on the same machine state.
         single, single_cost = _batch(bundle, scratch, "lockstep-1", runs=1 if quick else 4, jobs=1)
         report, batch_cost = _batch(bundle, scratch, "lockstep-2", runs=4 if quick else 200, jobs=2)
+        readback = _readback(report)
         realtime, realtime_cost = _batch(bundle, scratch, "realtime", runs=1, lockstep=False)
 
         cases = faultplan.matrix_cases()
@@ -178,6 +214,7 @@ def run(quick: bool) -> dict[str, Any]:
         "realtime": _throughput(realtime, realtime_cost, 1),
         "goal_per_core": GOAL_SPEEDUP,
         "goal_200_missions_wall_s": GOAL_200_WALL,
+        "record_readback": readback,
     }
     # Against real time, measured in this benchmark run: the same mission on the wall clock (no ratio
     # when that run failed, as a loaded machine makes it: its rate would be of a shorter, broken run).
