@@ -102,3 +102,23 @@ def test_a_message_of_another_layout_sends_the_whole_record_to_rosbags(flown: tu
     assert flightrecord._decode(path) is not None
     monkeypatch.setattr(flightrecord.mcapio, "scan", big_endian_once)
     assert flightrecord._decode(path) is None
+
+
+def test_a_recovered_record_reads_as_rosbags_reads_it(flown: tuple[Path, Course], tmp_path: Path) -> None:
+    """After kill -9 (the MCAP cut mid-chunk, no metadata.yaml) and `recover`, the rebuilt bag takes the fast path."""
+    from vcrl.runtime.record import recover
+
+    path, course = flown
+    copy = _copy(path, tmp_path)
+    (copy / "metadata.yaml").unlink()
+    mcap = next(copy.glob("*.mcap"))
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: len(data) * 2 // 3])
+    report = recover(copy)
+    assert not report.already_complete and report.total > 0
+    assert flightrecord._decode(copy) is not None
+    fast, trace = read_record_and_trace(copy, course)
+    slow = read_record(copy)
+    assert fast == slow and 0 < len(slow.odom) < len(read_record(path).odom)
+    assert trace is not None
+    assert_same_trace(trace, assess_record(str(copy), course))
