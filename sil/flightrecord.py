@@ -11,7 +11,8 @@ the poses' yaw is computed with each reader's own formula.
 
 Anything this reader does not expect (no metadata, a compressed or damaged chunk,
 counts that differ from `metadata.yaml`, a message of another layout) sends the
-record to the two rosbags readers as before, so their checks and errors apply.
+record to the two rosbags readers as before (the caller then asks `assess_record`
+for the trace), so their checks and errors apply.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from vcrl.runtime.record import (
     OdomSample,
     read_record,
 )
-from vcrl.sil.assess import Course, RecordTrace, assess_record, trace_of_poses
+from vcrl.sil.assess import Course, RecordTrace, trace_of_poses
 from vcrl.sil.bags import OdometryLayout, yaw_of_quaternion
 
 _CDR_LE = b"\x00\x01"
@@ -145,12 +146,12 @@ def read_flight_record(path: str | Path) -> FlightRecord:
 
 
 def read_record_and_trace(path: str | Path, course: Course) -> tuple[FlightRecord, RecordTrace | None]:
-    """The record (as `read_record` gives it) and, when it has poses, its trace (as
-    `sil.assess.assess_record(str(path), course)` gives it), from one reading."""
+    """The record (as `read_record` gives it) and its trace (as `sil.assess.assess_record(str(path),
+    course)` gives it) from one reading; the trace is None when the record has no poses, or when it
+    went to rosbags (then `assess_record` reads it, with its own errors)."""
     decoded = _decode(Path(path))
     if decoded is None:
-        record = read_record(path)
-        return record, assess_record(str(path), course) if record.odom else None
+        return read_record(path), None
     if not decoded.record.odom:
         return decoded.record, None
     x, y, psi, v, omega = decoded.columns

@@ -135,7 +135,7 @@ def _ms(seconds: float | None) -> float | None:
 def read_checked_record(path: Path, killed: bool, summary: Json | None, events: list[Json],
                         course: Any = None) -> tuple[Any, Json, Any]:
     """The record read back (recovered first after kill -9), what its check found, and given the
-    `sil.assess.Course`, its trace (None without one or without poses), all from one reading."""
+    `sil.assess.Course`, its trace when the one-pass reader read it (`sil.flightrecord`; else None)."""
     from vcrl.core.errors import VcrlError
     from vcrl.runtime.record import recover
     from vcrl.sil.flightrecord import read_flight_record, read_record_and_trace

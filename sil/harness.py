@@ -466,7 +466,7 @@ def _assess(ctx: HarnessContext, run: _Run, log: list[Json], injections: Sequenc
     truth = read_truth_log(run.paths["truth_log"])
     record, record_info, trace = read_checked_record(Path(run.paths["record"]), killed, summary, events, ctx.course)
     fault_windows = _fault_starts(run.vehicle, injections, lockstep)
-    attempts = _attempts(record, trace, events, fault_windows, warnings)
+    attempts = _attempts(ctx, record, record_info, trace, events, fault_windows, warnings)
     vehicle_faults = run.vehicle.get("faults", [])
     faults = [fault_result(injection, stale_ms=ctx.config.stale_ms, link=ctx.config.link, lockstep=lockstep,
                            vehicle_faults=vehicle_faults, record=record, record_info=record_info, truth=truth,
@@ -498,13 +498,16 @@ def _fault_starts(vehicle: Json, injections: Sequence[Injected], lockstep: bool)
     return starts
 
 
-def _attempts(record: Any, trace: Any, events: list[Json], fault_starts: Sequence[float],
-              warnings: list[str]) -> list[Json]:
-    """The run's subtask attempts (the record's trace via sil.assess, else the daemon's log), marking those a fault cut."""
-    from vcrl.sil.assess import segment_by_events
+def _attempts(ctx: HarnessContext, record: Any, record_info: Json, trace: Any, events: list[Json],
+              fault_starts: Sequence[float], warnings: list[str]) -> list[Json]:
+    """The run's subtask attempts (the record's trace via sil.assess, read with the record or now, else
+    the daemon's log), marking those a fault cut."""
+    from vcrl.sil.assess import assess_record, segment_by_events
 
     origin: float
-    if record is not None and trace is not None:
+    if record is not None and record.odom:
+        if trace is None:
+            trace = assess_record(record_info["path"], ctx.course)
         attempts = list(trace.attempts)
         origin = min(sample.stamp for sample in record.odom) / 1e9
         if trace.segmented_by != "events":

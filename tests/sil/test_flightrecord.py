@@ -73,8 +73,7 @@ def test_a_record_the_fast_path_does_not_expect_goes_to_rosbags(flown: tuple[Pat
     monkeypatch.setattr(flightrecord, "_decode", lambda p: calls.append(p))  # as if the layout did not fit
     record, trace = read_record_and_trace(copy, course)
     assert calls == [copy] and dataclasses.replace(record, path=path) == read_record(path)
-    assert trace is not None
-    assert_same_trace(trace, assess_record(str(copy), course))
+    assert trace is None, "the trace is assess_record's to read, with its own errors"
 
 
 def test_an_unclosed_record_is_refused_as_before(flown: tuple[Path, Course], tmp_path: Path) -> None:
