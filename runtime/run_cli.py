@@ -158,11 +158,12 @@ def lean_pymavlink() -> None:
     """Set up pymavlink for a daemon process, before anything imports it.
 
     MAVLink 2 framing with only the `common` dialect (every message the runtime
-    sends or reads is in it; others parse as unknown and are ignored), and without
-    the MAVLink 1 `all` dialect that mavutil imports only to help pyinstaller.
-    Measured: 7 MB less resident memory and 0.1 s faster start. Done here, not in
-    `runtime.link`, so a process that imports the runtime as a library (tests, SIL)
-    keeps whatever pymavlink setup it chose.
+    sends or reads is in it; others parse as unknown and are ignored). The daemon
+    itself no longer imports mavutil (runtime.link); should a library it loads do
+    so, the MAVLink 1 `all` dialect mavutil imports only to help pyinstaller stays
+    out (7 MB of resident memory). Done here, not in `runtime.link`, so a process
+    that imports the runtime as a library (tests, SIL) keeps whatever pymavlink
+    setup it chose.
     """
     os.environ.setdefault("MAVLINK20", "1")
     os.environ.setdefault("MAVLINK_DIALECT", "common")
