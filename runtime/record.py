@@ -2,8 +2,8 @@
 
 A record is a rosbag2 directory `PATH/` holding `PATH.mcap` and, once closed,
 `metadata.yaml`; it opens in Foxglove, PlotJuggler and `ros2 bag`. It is written
-with `rosbags` (imported only when a record is opened or read, so the daemon
-without `--record` never loads it). Stamps passed in are seconds on the loop's
+by `runtime.bagwriter` (the bytes rosbags would write, without importing it) and
+read back with `rosbags` (imported only when a record is read). Stamps passed in are seconds on the loop's
 clock (wall-clock aligned, `runtime.telemetry`); the bag stores int nanoseconds.
 
 Topics, and exactly what each message holds:
@@ -58,16 +58,15 @@ import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from vcrl.core.errors import ConfigError
 from vcrl.runtime import mcapio
+from vcrl.runtime.bagwriter import BagWriter, message_record
 
 if TYPE_CHECKING:
-    from rosbags.rosbag2 import Writer
-    from rosbags.rosbag2.storage_mcap import McapWriter
     from rosbags.typesys.store import Typestore
 
 ODOM_TOPIC = "/odom"
@@ -93,8 +92,11 @@ inference and send times (us), state, subtask (or null), observation (8 floats o
 the recorder's drop count."""
 RECORD_CLOSED = "record_closed"
 
-BAG_VERSION: Literal[8] = 8
-"""rosbag2 metadata version: rosbags writes 8 or 9; the older one suits older ROS 2 tools."""
+
+
+CHANNELS = {topic: n for n, topic in enumerate(TOPICS, 1)}
+"""Topic -> its MCAP channel id in every record (the order of `TOPICS`)."""
+_ODOM, _CMD, _EVENTS, _DIAGNOSTICS = (CHANNELS[t] for t in (ODOM_TOPIC, CMD_TOPIC, EVENTS_TOPIC, DIAGNOSTICS_TOPIC))
 
 
 def _stamp_ns(stamp: float) -> int:
@@ -102,6 +104,7 @@ def _stamp_ns(stamp: float) -> int:
 
 
 def _typestore() -> Typestore:
+    """A rosbags type store for reading records back (writing needs none: `runtime.bagwriter`)."""
     from rosbags.typesys import Stores, get_typestore
 
     return get_typestore(Stores.ROS2_JAZZY)
@@ -110,15 +113,13 @@ def _typestore() -> Typestore:
 def _jsonable(values: Mapping[str, object]) -> dict[str, object]:
     payload = dict(values)
     for key, value in payload.items():
-        if isinstance(value, np.ndarray):
+        if type(value) is np.ndarray:
             payload[key] = value.tolist()
     return payload
 
 
-class _Message(NamedTuple):
-    topic: str
-    stamp: int
-    payload: Any
+_Queued = tuple[int, int, Any]
+"""A message waiting to be written: (channel id, bag time ns, payload)."""
 
 
 @dataclass(frozen=True)
@@ -162,7 +163,7 @@ class FlightRecorder:
         self.clock_offset = clock_offset
         self._state: _WriteState | None = None
         # A deque with a length check: appending is one atomic operation, no lock on the loop's path.
-        self._queue: collections.deque[_Message] = collections.deque()
+        self._queue: collections.deque[_Queued] = collections.deque()
         self._dropped = 0
         self._flushed = 0
         self._wake = threading.Event()
@@ -186,38 +187,47 @@ class FlightRecorder:
         """Messages durably on disk (in closed, fsynced chunks) so far."""
         return self._flushed
 
-    def _put(self, message: _Message) -> None:
+    def _put(self, message: _Queued) -> None:
         if not self._accepting:
             if not self._opened:
                 msg = f"{self.path}: the flight record is not open"
                 raise RuntimeError(msg)
             return
-        if len(self._queue) >= self.queue_size:
+        queue = self._queue
+        if len(queue) >= self.queue_size:
             self._dropped += 1
             return
-        self._queue.append(message)
-        if not self.background and len(self._queue) >= _BATCH:
+        queue.append(message)
+        if not self.background and len(queue) >= _BATCH:
             self._write_now()
 
     def odom(self, stamp: float, x: float, y: float, psi: float, v: float, omega: float) -> None:
         """A telemetry sample (site frame, psi CCW from east) received at `stamp` (s)."""
-        self._put(_Message(
-            ODOM_TOPIC, _stamp_ns(self.clock_offset + stamp), (float(x), float(y), float(psi), float(v), float(omega))
-        ))
+        self._put((_ODOM, round((self.clock_offset + stamp) * 1e9), (x, y, psi, v, omega)))
 
     def command(self, stamp: float, v: float, omega: float) -> None:
         """The command sent at `stamp` (s)."""
-        self._put(_Message(CMD_TOPIC, _stamp_ns(self.clock_offset + stamp), (float(v), float(omega))))
+        self._put((_CMD, round((self.clock_offset + stamp) * 1e9), (v, omega)))
 
     def event(self, stamp: float, event: Mapping[str, object]) -> None:
         """An event (fields as `EVENT_FIELDS`); `stamp` (s) becomes its bag time."""
-        self._put(_Message(EVENTS_TOPIC, _stamp_ns(self.clock_offset + stamp), _jsonable(event)))
+        payload = _jsonable(event)
+        payload["stamp"] = stamp_ns = _stamp_ns(self.clock_offset + stamp)
+        self._put((_EVENTS, stamp_ns, payload))
 
-    def diagnostics(self, stamp: float, values: Mapping[str, object]) -> None:
-        """One tick's diagnostics (fields as `DIAGNOSTICS_FIELDS`); `stamp` (s) becomes its bag time."""
-        payload = _jsonable(values)
-        payload["record_dropped"] = self._dropped
-        self._put(_Message(DIAGNOSTICS_TOPIC, _stamp_ns(self.clock_offset + stamp), payload))
+    def diagnostics(self, stamp: float, values: dict[str, object]) -> None:
+        """One tick's diagnostics (fields as `DIAGNOSTICS_FIELDS`); `stamp` (s) becomes its bag time.
+
+        The recorder keeps `values` (a fresh dict per call: it is written as it is, later):
+        numpy arrays in it are replaced by lists now, and `record_dropped` and `stamp` are set.
+        """
+        for key, value in values.items():
+            if type(value) is np.ndarray:
+                values[key] = value.tolist()
+        stamp_ns = round((self.clock_offset + stamp) * 1e9)
+        values["record_dropped"] = self._dropped
+        values["stamp"] = stamp_ns
+        self._put((_DIAGNOSTICS, stamp_ns, values))
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -226,9 +236,6 @@ class FlightRecorder:
         if self._opened:
             msg = f"{self.path}: the flight record is already open"
             raise RuntimeError(msg)
-        from rosbags.rosbag2 import StoragePlugin, Writer
-        from rosbags.rosbag2.storage_mcap import McapWriter
-
         if self.path.exists() or self._directory.exists():
             where = self.path if self.path.exists() else self._directory
             msg = f"{where}: flight record: expected a path that does not exist yet, got an existing one"
@@ -236,25 +243,15 @@ class FlightRecorder:
         if not self.path.parent.is_dir():
             msg = f"{self.path}: flight record: expected an existing parent directory, got {self.path.parent}"
             raise ConfigError(msg)
-        writer = Writer(self._directory, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+        writer = BagWriter(self._directory, TOPICS)
         try:
             writer.open()
         except OSError as exc:
             msg = f"{self.path}: flight record: cannot create it: {exc.strerror or exc}"
             raise ConfigError(msg) from exc
-        storage = writer.storage
-        if not isinstance(storage, McapWriter):  # the periodic flush relies on its chunks
-            msg = "rosbags: expected the MCAP storage writer"
-            raise ConfigError(msg)
-        typestore = _typestore()
-        connections = {topic: writer.add_connection(topic, msgtype, typestore=typestore)
-                       for topic, msgtype in TOPICS.items()}
         self._opened = True
         self._accepting = True
-        self._state = _WriteState(
-            writer, storage, connections, _Encoder(typestore), dict.fromkeys(TOPICS, 0),
-            next_flush=time.monotonic() + self.flush_interval,
-        )
+        self._state = _WriteState(writer, next_flush=time.monotonic() + self.flush_interval)
         if self.background:
             self._thread = threading.Thread(target=self._write_loop, name="flight-record", daemon=True)
             self._thread.start()
@@ -292,13 +289,11 @@ class FlightRecorder:
         try:
             while True:
                 closing = self._closing  # read before draining, so nothing queued before close is missed
-                # Hand the GIL back after each message: the 80 Hz loop waking up mid-burst
-                # then waits for one message's encoding (~20 us), not for the whole burst.
                 self._drain(state)
                 if closing:
                     break
                 if time.monotonic() >= state.next_flush:
-                    _flush_chunk(state.storage)
+                    state.writer.flush()
                     self._flushed += state.pending
                     state.pending = 0
                     state.next_flush = time.monotonic() + self.flush_interval
@@ -314,11 +309,13 @@ class FlightRecorder:
         assert state is not None
         batch = list(self._queue)
         self._queue.clear()
-        done = sum(state.written.values())
+        done = sum(state.writer.written.values())
         try:
-            _write_batch(state, batch)
+            state.writer.write_many([(channel, stamp, _encode(channel, stamp, payload))
+                                     for channel, stamp, payload in batch])
+            state.pending += len(batch)
         except Exception as exc:  # as in the thread: the record stops, the caller goes on
-            self._dropped += len(batch) - (sum(state.written.values()) - done)  # what the batch did not write
+            self._dropped += len(batch) - (sum(state.writer.written.values()) - done)  # what the batch did not write
             self._fail(state, exc)
             return
         if finish:
@@ -328,28 +325,33 @@ class FlightRecorder:
                 self._fail(state, exc)
 
     def _drain(self, state: _WriteState) -> None:
+        write = state.writer.write
         while self._queue:
-            message = self._queue.popleft()
-            _write_message(state.writer, state.storage, state.connections[message.topic], message.stamp,
-                           state.encode(message))
-            state.written[message.topic] += 1
+            channel, stamp, payload = self._queue.popleft()
+            write(channel, stamp, _encode(channel, stamp, payload))
             state.pending += 1
+            # Hand the GIL back after each message: the 80 Hz loop waking up mid-burst
+            # then waits for one message's encoding (~20 us), not for the whole burst.
             time.sleep(0)
 
     def _finish(self, state: _WriteState) -> None:
-        writer, written = state.writer, state.written
-        last = writer.max_timestamp or time.time_ns()
-        closing_event = {"from": None, "to": None, "subtask": None, "reason": RECORD_CLOSED,
-                         "detail": {"dropped": self._dropped, "written": dict(written)}}
-        writer.write(state.connections[EVENTS_TOPIC], last, state.encode(_Message(EVENTS_TOPIC, last, closing_event)))
-        written[EVENTS_TOPIC] += 1
+        writer = state.writer
+        last = writer.last_stamp or time.time_ns()
+        closing_event = {"stamp": last, "from": None, "to": None, "subtask": None, "reason": RECORD_CLOSED,
+                         "detail": {"dropped": self._dropped, "written": self._written(writer)}}
+        writer.write(_EVENTS, last, _encode(_EVENTS, last, closing_event))
         writer.close()
         self._flushed += state.pending + 1
         # A call racing close() (past the open check, appended after the last drain) is counted.
         self._dropped += len(self._queue)
         if self._directory != self.path:
             finish_single_file(self._directory, self.path)
-        self._summary = RecordSummary(self.path, written, self._dropped, None)
+        self._summary = RecordSummary(self.path, self._written(writer), self._dropped, None)
+
+    @staticmethod
+    def _written(writer: BagWriter) -> dict[str, int]:
+        written = writer.written
+        return {topic: written[channel.id] for topic, channel in writer.channels.items()}
 
     def _fail(self, state: _WriteState, exc: Exception) -> None:
         error = f"{type(exc).__name__}: {exc}"
@@ -360,7 +362,7 @@ class FlightRecorder:
         with contextlib.suppress(Exception):
             state.writer.abort()
         # The directory stays where it is: `recover` rebuilds it from its flushed chunks.
-        self._summary = RecordSummary(self._directory, state.written, self._dropped, error)
+        self._summary = RecordSummary(self._directory, self._written(state.writer), self._dropped, error)
 
 
 _BATCH = 4096
@@ -371,104 +373,18 @@ _BATCH = 4096
 class _WriteState:
     """The open bag and what the writer has done with it."""
 
-    writer: Writer
-    storage: McapWriter
-    connections: Mapping[str, Any]
-    encode: _Encoder
-    written: dict[str, int]
+    writer: BagWriter
     pending: int = 0
     """Written since the last flushed chunk."""
     next_flush: float = 0.0
     """Monotonic time of the next periodic flush (the writer thread's)."""
 
 
-_MESSAGE_HEADER = struct.Struct("<BQHIQQ")
-"""MCAP Message record: opcode 0x05, body length, channel id, sequence (0), log time, publish time."""
-
-
-def _write_message(writer: Writer, storage: McapWriter, connection: Any, stamp: int, data: bytes) -> None:
-    """What `Writer.write` does for an MCAP bag without compression, in one pack and one write.
-
-    rosbags builds each record from several small writes and checks the connection
-    against a list of dataclasses: at a replay's rate that was most of the recorder's
-    time. The bookkeeping (chunk index, times, counts) is the same, so the bag is byte
-    for byte the one `Writer.write` makes (tests/runtime/test_record_encoding.py).
-    """
-    chunk = storage.chunk
-    storage.message_start_time = min(stamp, storage.message_start_time)
-    storage.message_end_time = max(stamp, storage.message_end_time)
-    storage.channel_stats[connection.id] += 1
-    chunk.message_start_time = min(stamp, chunk.message_start_time)
-    chunk.message_end_time = max(stamp, chunk.message_end_time)
-    chunk.msgs[connection.id].append((stamp, chunk.bio.tell()))
-    chunk.bio.write(_MESSAGE_HEADER.pack(0x05, 22 + len(data), connection.id, 0, stamp, stamp) + data)
-    if chunk.bio.tell() > 2**20:
-        storage.close_chunk()
-    writer.counts[connection.id] += 1
-    writer.min_timestamp = min(stamp, writer.min_timestamp)
-    writer.max_timestamp = max(stamp, writer.max_timestamp)
-
-
-def _write_batch(state: _WriteState, messages: list[_Message]) -> None:
-    """`_write_message` for each message in turn, in one pass: the same bytes and bookkeeping.
-
-    Each MCAP record is packed whole (header and CDR together, `_Encoder.record`), a chunk's
-    records go to it in one write, and the times and counts are settled once per chunk.
-    Chunks close where the one-by-one writes close them (past 1 MiB), so the bag is byte
-    for byte the same (tests/runtime/test_record_encoding.py).
-    """
-    writer, storage, record = state.writer, state.storage, state.encode.record
-    ids = {topic: connection.id for topic, connection in state.connections.items()}
-    written = state.written
-    start = 0
-    while start < len(messages):
-        chunk = storage.chunk
-        index = chunk.msgs
-        before = {cid: len(index.get(cid, ())) for cid in ids.values()}  # get: no empty index entries
-        position = chunk.bio.tell()
-        parts = []
-        end = start
-        for message in messages[start:]:
-            cid = ids[message.topic]
-            data = record(cid, message)
-            index[cid].append((message.stamp, position))
-            position += len(data)
-            parts.append(data)
-            end += 1
-            if position > 2**20:
-                break
-        chunk.bio.write(b"".join(parts))
-        stamps = [m.stamp for m in messages[start:end]]
-        first, last = min(stamps), max(stamps)
-        storage.message_start_time = min(first, storage.message_start_time)
-        storage.message_end_time = max(last, storage.message_end_time)
-        chunk.message_start_time = min(first, chunk.message_start_time)
-        chunk.message_end_time = max(last, chunk.message_end_time)
-        writer.min_timestamp = min(first, writer.min_timestamp)
-        writer.max_timestamp = max(last, writer.max_timestamp)
-        for topic, cid in ids.items():
-            count = len(index.get(cid, ())) - before[cid]
-            if count:
-                storage.channel_stats[cid] += count
-                writer.counts[cid] += count
-                written[topic] += count
-        state.pending += end - start
-        if position > 2**20:
-            storage.close_chunk()
-        start = end
-
-
-def _flush_chunk(storage: McapWriter) -> None:
-    """Close the MCAP chunk being built and push it to disk, so a kill keeps it."""
-    if not storage.chunk.msgs:
-        return
-    storage.close_chunk()
-    storage.bio.flush()
-    os.fsync(storage.bio.fileno())
-
-
 _JSON = json.JSONEncoder(allow_nan=True, separators=(",", ":"), default=str)
 """What `json.dumps(..., allow_nan=True, separators=(",", ":"), default=str)` builds anew at every call."""
+
+_CDR_LE = b"\x00\x01\x00\x00"
+"""Encapsulation header: CDR, little-endian."""
 
 
 def _cdr_string(text: str) -> bytes:
@@ -477,62 +393,37 @@ def _cdr_string(text: str) -> bytes:
     return struct.pack("<I", len(data) + 1) + data + b"\x00"
 
 
-class _Encoder:
-    """CDR bytes of a queued message, packed directly (the layouts are fixed).
+# After the stamp: frame_id (u32 length + "site\0", padded to 4), child_frame_id (padded so the
+# doubles start 8-aligned from the payload), then pose, its covariance (zeros), twist, its covariance.
+_FRAMES = _cdr_string(SITE_FRAME) + b"\x00" * 3 + _cdr_string(BODY_FRAME) + b"\x00" * 6
+_ODOM_LENGTH = len(_CDR_LE) + 8 + len(_FRAMES) + 7 * 8 + 288 + 6 * 8 + 288
+_ODOM_RECORD = struct.Struct(f"<BQHIQQ4siI{len(_FRAMES)}s7d288x6d288x")
+"""A whole MCAP Message record of /odom: `bagwriter.MESSAGE_HEADER`, then its CDR, in one pack."""
+_TWIST_RECORD = struct.Struct("<BQHIQQ4s6d")
+_STRING_RECORD = struct.Struct("<BQHIQQ4sI")
 
-    `struct` instead of the type store's generic serializer: a tenth of the cost for
-    Odometry, which is what lets the writer keep up with a replay (`tests/runtime/
-    test_record.py` checks the bytes equal the type store's serialization).
+
+def _encode(channel: int, stamp: int, payload: Any) -> bytes:
+    """The MCAP Message record (header and CDR) of a queued message.
+
+    The CDR is packed directly with `struct` (the layouts are fixed): a tenth of the type
+    store's generic serializer for Odometry (tests/runtime/test_record_encoding.py checks
+    the bytes equal its serialization).
     """
-
-    _CDR_LE = b"\x00\x01\x00\x00"
-    """Encapsulation header: CDR, little-endian."""
-    _STAMP = struct.Struct("<iI")
-    # After the stamp: frame_id (u32 length + "site\0", padded to 4), child_frame_id (padded so the
-    # doubles start 8-aligned from the payload), then pose, its covariance (zeros), twist, its covariance.
-    _FRAMES = _cdr_string(SITE_FRAME) + b"\x00" * 3 + _cdr_string(BODY_FRAME) + b"\x00" * 6
-    _ODOM = struct.Struct("<7d288x6d288x")
-    _TWIST = struct.Struct("<6d")
-
-    _ODOM_LENGTH = len(_CDR_LE) + _STAMP.size + len(_FRAMES) + _ODOM.size
-    _ODOM_RECORD = struct.Struct(f"<BQHIQQ4siI{len(_FRAMES)}s7d288x6d288x")
-    """A whole MCAP Message record of /odom: `_MESSAGE_HEADER`, then the CDR above, in one pack."""
-    _TWIST_RECORD = struct.Struct("<BQHIQQ4s6d")
-
-    def __init__(self, typestore: Typestore) -> None:
-        del typestore  # the layouts are ROS 2's; the type store registers the same definitions in the bag
-
-    def record(self, cid: int, message: _Message) -> bytes:
-        """The MCAP Message record (header and data) of `message` on channel `cid`."""
-        topic, stamp = message.topic, message.stamp
-        if topic == ODOM_TOPIC:
-            x, y, psi, v, omega = message.payload
-            sec, nanosec = divmod(stamp, 1_000_000_000)
-            half = psi / 2.0
-            return self._ODOM_RECORD.pack(
-                0x05, 22 + self._ODOM_LENGTH, cid, 0, stamp, stamp, self._CDR_LE, sec, nanosec, self._FRAMES,
-                x, y, 0.0, 0.0, 0.0, math.sin(half), math.cos(half), v, 0.0, 0.0, 0.0, 0.0, omega,
-            )
-        if topic == CMD_TOPIC:
-            v, omega = message.payload
-            return self._TWIST_RECORD.pack(0x05, 22 + 52, cid, 0, stamp, stamp, self._CDR_LE, v, 0.0, 0.0, 0.0, 0.0, omega)
-        data = self(message)
-        return _MESSAGE_HEADER.pack(0x05, 22 + len(data), cid, 0, stamp, stamp) + data
-
-    def __call__(self, message: _Message) -> bytes:
-        if message.topic == ODOM_TOPIC:
-            x, y, psi, v, omega = message.payload
-            sec, nanosec = divmod(message.stamp, 1_000_000_000)
-            half = psi / 2.0
-            return b"".join((
-                self._CDR_LE, self._STAMP.pack(sec, nanosec), self._FRAMES,
-                self._ODOM.pack(x, y, 0.0, 0.0, 0.0, math.sin(half), math.cos(half), v, 0.0, 0.0, 0.0, 0.0, omega),
-            ))
-        if message.topic == CMD_TOPIC:
-            v, omega = message.payload
-            return self._CDR_LE + self._TWIST.pack(v, 0.0, 0.0, 0.0, 0.0, omega)
-        fields = {**message.payload, "stamp": message.stamp}
-        return self._CDR_LE + _cdr_string(_JSON.encode(fields))
+    if channel == _ODOM:
+        x, y, psi, v, omega = payload
+        sec, nanosec = divmod(stamp, 1_000_000_000)
+        half = psi / 2.0
+        return _ODOM_RECORD.pack(
+            0x05, 22 + _ODOM_LENGTH, channel, 0, stamp, stamp, _CDR_LE, sec, nanosec, _FRAMES,
+            x, y, 0.0, 0.0, 0.0, math.sin(half), math.cos(half), v, 0.0, 0.0, 0.0, 0.0, omega,
+        )
+    if channel == _CMD:
+        v, omega = payload
+        return _TWIST_RECORD.pack(0x05, 22 + 52, channel, 0, stamp, stamp, _CDR_LE, v, 0.0, 0.0, 0.0, 0.0, omega)
+    text = _JSON.encode(payload).encode("utf-8")
+    # std_msgs/String: the CDR header, then the string's length with its NUL, the text, the NUL.
+    return _STRING_RECORD.pack(0x05, 22 + 9 + len(text), channel, 0, stamp, stamp, _CDR_LE, len(text) + 1) + text + b"\x00"
 
 
 # --- reading -----------------------------------------------------------------------------------
@@ -690,8 +581,6 @@ def recover(path: str | Path) -> RecoveryReport:
     rebuilt MCAP replaces the damaged one atomically, then `metadata.yaml` is
     put in place, so running `recover` again after an interruption is safe.
     """
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
     path = Path(path)
     staging = staging_directory(path)
     if staging != path:
@@ -718,15 +607,15 @@ def recover(path: str | Path) -> RecoveryReport:
         shutil.rmtree(rebuilding)
     rebuilding.mkdir()
     rebuilt_dir = rebuilding / path.name
-    store = _typestore()
-    writer = Writer(rebuilt_dir, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
-    writer.open()
-    connections = {}
-    for cid, (topic, sid, encoding) in sorted(scanned.channels.items()):
-        msgtype = scanned.schemas[sid][0]
-        connections[cid] = writer.add_connection(topic, msgtype, typestore=store, serialization_format=encoding)
-    for cid, stamp, raw in scanned.messages:
-        writer.write(connections[cid], stamp, raw)
+    channels = sorted(scanned.channels.items())
+    for cid, (topic, _, encoding) in channels:
+        if encoding != "cdr":
+            msg = f"{mcap}: channel {cid} ({topic}): expected message encoding cdr, got {encoding!r}"
+            raise ConfigError(msg)
+    writer = BagWriter(rebuilt_dir, {topic: scanned.schemas[sid][0] for _, (topic, sid, _) in channels}).open()
+    renumbered = {cid: writer.channels[topic].id for cid, (topic, _, _) in channels}
+    writer.write_many((renumbered[cid], stamp, message_record(renumbered[cid], stamp, bytes(raw)))
+                      for cid, stamp, raw in scanned.messages)
     writer.close()
 
     os.replace(rebuilt_dir / mcap.name, mcap)

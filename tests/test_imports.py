@@ -84,3 +84,24 @@ def test_the_daemon_starts_without_what_it_does_not_use(tmp_path: Path) -> None:
     code = DAEMON_START.format(bundle=str(bundle), unneeded=UNNEEDED_AT_START)
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     assert json.loads(out.stdout) == []
+
+
+RECORDING = """
+import json, sys
+from vcrl.runtime.record import FlightRecorder
+with FlightRecorder({path!r}) as recorder:
+    for i in range(200):
+        recorder.odom(i / 80, 0.1 * i, 0.0, 0.0, 1.0, 0.0)
+        recorder.command(i / 80, 1.0, 0.0)
+        recorder.diagnostics(i / 80, {{"tick": i}})
+assert recorder.close().error is None
+print(json.dumps(sorted(m for m in ("rosbags", "yaml", "ruamel") if m in sys.modules)))
+"""
+
+
+def test_recording_a_flight_loads_neither_rosbags_nor_a_yaml_library(tmp_path: Path) -> None:
+    """The record is written by runtime.bagwriter: its start costs no type store, its close no YAML dumper."""
+    out = subprocess.run([sys.executable, "-c", RECORDING.format(path=str(tmp_path / "flight"))], cwd=tmp_path,
+                         capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout) == []
+    assert (tmp_path / "flight" / "metadata.yaml").is_file()
