@@ -23,6 +23,7 @@ from vcrl.runtime.record import (
     ODOM_TOPIC,
     RECORD_CLOSED,
     FlightRecorder,
+    WriteMode,
     read_record,
     recover,
 )
@@ -45,13 +46,13 @@ def _write_ticks(recorder: FlightRecorder, n: int, obs: np.ndarray) -> None:
                                    "detail": f"tick {i}"})
 
 
-@pytest.mark.parametrize(("background", "n"), [(True, 400), (False, 3000)])
-def test_roundtrip_every_tick_exactly(tmp_path: Path, background: bool, n: int) -> None:
-    """With the writer thread, and written in the caller's thread a batch at a time (a replay's):
-    3,000 ticks are several batches and several chunks."""
+@pytest.mark.parametrize(("mode", "n"), [(WriteMode.THREAD, 400), (WriteMode.CALLER, 3000), (WriteMode.PROCESS, 3000)])
+def test_roundtrip_every_tick_exactly(tmp_path: Path, mode: WriteMode, n: int) -> None:
+    """With the writer thread, in the caller's thread a batch at a time, and in a writer process (a
+    replay's): 3,000 ticks are several batches and several chunks."""
     path = tmp_path / "flight"
     obs = np.zeros(8, dtype=np.float32)
-    with FlightRecorder(path, queue_size=1 << 20, background=background) as recorder:
+    with FlightRecorder(path, queue_size=1 << 20, mode=mode) as recorder:
         _write_ticks(recorder, n, obs)
     summary = recorder.close()  # idempotent: the same summary again
     assert summary.dropped == 0 and summary.error is None
@@ -85,7 +86,7 @@ def test_a_failed_batch_stops_the_record_and_counts_what_it_did_not_write(tmp_pa
         def __str__(self) -> str:
             raise RuntimeError("no text")
 
-    recorder = FlightRecorder(tmp_path / "flight", background=False).open()
+    recorder = FlightRecorder(tmp_path / "flight", mode=WriteMode.CALLER).open()
     for i in range(10):
         recorder.command(T0 + i / 80.0, 0.5, 0.0)
     recorder.diagnostics(T0 + 0.2, {"tick": 10, "value": Unprintable()})
