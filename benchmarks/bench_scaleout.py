@@ -112,7 +112,7 @@ def _sil_batch(config: Any, executor: Executor | None = None) -> dict[str, Any]:
 
 def _on_ray(cpus: int, scratch: Path, steps: int, sil_runs: int) -> dict[str, Any]:
     from vcrl.core.executor import PLAIN
-    from vcrl.core.executor_ray import RayExecutor
+    from vcrl.training.executor_ray import RayExecutor
     from vcrl.training.workers import torch_worker
 
     started = time.perf_counter()

@@ -2,9 +2,12 @@
 
 A job is a picklable request and a top-level function that runs it, so any `Executor` can
 take it: the local process pool (default), the in-process serial executor (tests,
-debugging), or a Ray cluster (`vcrl.core.executor_ray`, the `cluster` extra). Training and
-estimation jobs (`vcrl.training`) and SIL runs (`vcrl.sil`) use it alike. Jobs carry paths,
-not data: their inputs and outputs are files, which a cluster reads from shared storage.
+debugging), or a backend another package plugs in (entry-point group `vcrl.executors`: Ray's
+is `vcrl.training.executor_ray`, the `cluster` extra). Training and estimation jobs
+(`vcrl.training`) and SIL runs (`vcrl.sil`) use it alike; a caller names a backend by its kind
+and never imports it, so SIL runs go to Ray without `vcrl.sil` reaching into `vcrl.training`.
+Jobs carry paths, not data: their inputs and outputs are files, which a cluster reads from
+shared storage.
 
 Nothing here loads a numerical library: what a worker needs before its jobs (environment
 variables, a thread count, a function that configures its libraries) is a `WorkerSetup` the
@@ -22,14 +25,19 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar, runtime_checkable
 
 from vcrl.core.errors import EXIT_JOB_FAILED, ConfigError, VcrlError
+
+if TYPE_CHECKING:
+    from importlib.metadata import EntryPoint
 
 Job = TypeVar("Job")
 Result = TypeVar("Result")
 
-EXECUTOR_KINDS = ("local", "serial", "ray")
+BUILTIN_KINDS = ("local", "serial")
+BACKEND_GROUP = "vcrl.executors"
+"""The entry-point group of the other kinds: name -> an `ExecutorBackend` (see pyproject.toml)."""
 LOCAL_RAY = "local"
 """ray.init's address for a new Ray instance on this machine (rather than joining one it finds)."""
 
@@ -198,32 +206,58 @@ def parse_ray_address(text: str) -> str:
     return text
 
 
-def require_ray() -> None:
-    """Refuse `--executor ray` up front (before any output is written) where Ray is not installed."""
-    from importlib.util import find_spec
+class ExecutorBackend(Protocol):
+    """An executor kind a package plugs in under `BACKEND_GROUP`; its module imports its library lazily."""
 
-    if find_spec("ray") is None:
-        msg = "--executor ray: Ray is not installed (pip install 'vcrl[cluster]')"
+    def require(self) -> None:
+        """Raise `ExecutorError` if this backend cannot run here (its library missing); cheap, nothing connected."""
+        ...
+
+    def connect(self, workers: int | None, address: str | None, setup: WorkerSetup) -> Executor:
+        """A connected executor: `workers` caps the jobs in flight (None: the backend's default), `address`
+        is where to run (None: this machine), `setup` configures each worker."""
+        ...
+
+
+def _plugged_in() -> dict[str, EntryPoint]:
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep for ep in entry_points(group=BACKEND_GROUP)}
+
+
+def executor_kinds() -> tuple[str, ...]:
+    """The kinds `make_executor` takes here: the built-in ones, then the installed backends'."""
+    return (*BUILTIN_KINDS, *sorted(_plugged_in()))
+
+
+def backend(kind: str) -> ExecutorBackend:
+    """The backend registered as `kind`, its module imported now (which loads no library of its own)."""
+    found = _plugged_in().get(kind)
+    if found is None:
+        msg = f"executor: expected one of {', '.join(executor_kinds())}, got {kind!r}"
         raise ExecutorError(msg)
+    plugin: ExecutorBackend = found.load()
+    return plugin
 
 
-def make_executor(kind: str = "local", workers: int | None = None, ray_address: str | None = None,
+def require_executor(kind: str) -> None:
+    """Refuse an executor kind up front (before any output is written) that cannot run here."""
+    if kind not in BUILTIN_KINDS:
+        backend(kind).require()
+
+
+def make_executor(kind: str = "local", workers: int | None = None, address: str | None = None,
                   setup: WorkerSetup = PLAIN) -> Executor:
-    """`local` (process pool over the available cores), `serial` (in this process) or `ray`.
+    """`local` (process pool over the available cores), `serial` (in this process) or a backend's kind (`ray`).
 
-    For `ray`, `workers` caps the tasks in flight and `ray_address` is `auto`, `HOST:PORT` or
-    None (a local Ray on this machine); the executor is connected on return.
+    For a backend, `workers` caps the tasks in flight and `address` is where it runs (Ray: `auto`,
+    `HOST:PORT` or None, a local Ray on this machine); the executor is connected on return.
     """
     if kind == "local":
         return local_executor(workers, setup)
     if kind == "serial":
         return SerialExecutor()
-    if kind == "ray":
-        from vcrl.core.executor_ray import RayExecutor
-
-        return RayExecutor(ray_address, max_pending=workers, setup=setup).setup()
-    msg = f"executor: expected one of {', '.join(EXECUTOR_KINDS)}, got {kind!r}"
-    raise ExecutorError(msg)
+    return backend(kind).connect(workers, address, setup)
 
 
 def run_all(executor: Executor, fn: Callable[[Job], Result], jobs: Sequence[Job]) -> list[Result]:

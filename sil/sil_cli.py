@@ -150,14 +150,15 @@ def handle(args: argparse.Namespace) -> int:
             executor.shutdown(wait=True, cancel_futures=True)
         for signum, handler in previous.items():
             signal.signal(signum, handler)
-    # Printed once Ray is gone: while it is connected, the driver's stdout carries Ray's own notes (core.executor_ray).
+    # Printed once Ray is gone: while it is connected, the driver's stdout carries Ray's own notes (training.executor_ray).
     print(output)
     return code
 
 
 def _executor(args: argparse.Namespace) -> Any:
     """None for runs supervised here; for --executor ray, one connected to the cluster (each run a task of one CPU:
-    in lockstep the vehicle and the daemon take turns)."""
+    in lockstep the vehicle and the daemon take turns). The seam loads Ray's backend by its kind: vcrl.sil never
+    imports it (it lives in vcrl.training)."""
     if args.executor != "ray":
         return None
     from vcrl.core.executor import PLAIN, make_executor, parse_ray_address
@@ -240,14 +241,14 @@ def _config(args: argparse.Namespace) -> Any:
         given = "--realtime" if args.realtime else ("--faults" if args.faults else "--faults-matrix")
         msg = f"--certify: expected lockstep runs without faults (policy outcomes are the trials), got {given}"
         raise SilError(msg)
-    from vcrl.core.executor import parse_ray_address, require_ray
+    from vcrl.core.executor import parse_ray_address, require_executor
 
     parse_ray_address(args.ray_address)
     if args.executor == "ray":
         if args.realtime:
             msg = "--executor ray: expected lockstep runs (runs on the wall clock on shared workers spoil each other's timing), got --realtime"
             raise SilError(msg)
-        require_ray()
+        require_executor("ray")
     if args.runs < 1:
         msg = f"--runs: expected a number of runs >= 1, got {args.runs}"
         raise SilError(msg)

@@ -3,7 +3,8 @@
 core/ is the bottom floor; runtime/ and hlm/ stand on core/ alone; training/, export/ and sil/ may
 use the floors below them but never each other; no package is reached from below, and no
 package-level cycle exists. Third-party imports are held to each layer's list, so the robot install
-never needs a training, simulation or solver stack.
+never needs a training, simulation or solver stack. Ray is imported by one module of training/, the
+executor backend it plugs into core's seam; sil/ reaches Ray through that seam alone.
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ import ast
 import subprocess
 import sys
 import sysconfig
+import tomllib
+from importlib.metadata import entry_points
 from pathlib import Path
 
 import pytest
@@ -38,12 +41,8 @@ THIRD_PARTY_ALLOWED = {
 FORBIDDEN_HEAVY = {
     "runtime": HEAVY - {"rosbags"},  # the flight record may use rosbags
 }
-MODULE_ALLOWED = {
-    # The executor seam's Ray backend, the one module that may import Ray (lazily, inside its functions).
-    "core/executor_ray.py": {"ray"},
-}
-"""Third-party tops one module may import beyond its layer's list."""
-RAY_BACKEND = "core/executor_ray.py"
+RAY_BACKEND = "training/executor_ray.py"
+"""The executor seam's Ray backend, the one module that may import Ray (lazily, inside its functions)."""
 STDLIB = set(sys.stdlib_module_names)
 
 
@@ -142,7 +141,7 @@ def test_third_party_imports_stay_in_their_layer() -> None:
             if top in STDLIB or top in ("vcrl", "__future__"):
                 continue
             allowed = THIRD_PARTY_ALLOWED.get(package)
-            if allowed is not None and top not in allowed | MODULE_ALLOWED.get(module, set()):
+            if allowed is not None and top not in allowed:
                 bad.append(f"{module}:{line}: {package}/ may not import {name} (only {sorted(allowed)})")
             if top in FORBIDDEN_HEAVY.get(package, set()):
                 bad.append(f"{module}:{line}: the daemon may not import {name}")
@@ -173,6 +172,50 @@ def test_ray_is_imported_by_its_executor_backend_alone_and_only_lazily() -> None
             elif top_level:
                 bad.append(f"{module}:{line}: import {name} at module level (import it where it is used)")
     assert bad == [], "\n".join(bad)
+
+
+def test_core_never_imports_ray() -> None:
+    """Not even lazily: the seam loads a backend by its kind, from the package that registers it."""
+    bad = [f"{module}:{line}: import {name}" for module, imports in _graph().items() if module.startswith("core/")
+           for _, line, name, _ in imports if name.split(".")[0] == "ray"]
+    assert bad == [], "\n".join(bad)
+
+
+def _file_of(target: str) -> str:
+    """The module file of an entry point's `module:attribute`."""
+    module = target.partition(":")[0]
+    assert module.startswith("vcrl."), target
+    return module.removeprefix("vcrl.").replace(".", "/") + ".py"
+
+
+def test_the_ray_backend_is_plugged_into_the_seam_by_its_package() -> None:
+    """pyproject.toml registers training/'s backend as the kind `ray`, and the installed metadata agrees."""
+    from vcrl.core.executor import BACKEND_GROUP
+
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))
+    declared = pyproject["project"]["entry-points"][BACKEND_GROUP]
+    assert {kind: _file_of(target) for kind, target in declared.items()} == {"ray": RAY_BACKEND}
+    installed = {ep.name: ep.value for ep in entry_points(group=BACKEND_GROUP)}
+    assert installed == declared, "the installed entry points are stale: pip install -e . again"
+
+
+def _executor_kinds_asked(path: Path) -> set[str]:
+    """The kinds a module names literally in its `make_executor(KIND, ...)` calls."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    return {
+        node.args[0].value for node in ast.walk(tree)
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "make_executor"
+        and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)
+    }
+
+
+def test_sil_reaches_ray_only_through_the_executor_seam() -> None:
+    """Everything sil/ imports, even lazily, stays clear of training/ and Ray; it asks core's seam for `ray`."""
+    reached = _closure([name for name in _graph() if name.startswith("sil/")])
+    assert "sil/harness.py" in reached and "core/executor.py" in reached  # the walk does follow imports
+    assert not any(name.startswith("training/") for name in reached), sorted(reached)
+    asked = {name: _executor_kinds_asked(ROOT / name) for name in reached if name.startswith("sil/")}
+    assert {name for name, kinds in asked.items() if "ray" in kinds} == {"sil/sil_cli.py"}
 
 
 def _targets(path: Path) -> set[str]:

@@ -157,12 +157,11 @@ class TerminalProgress:
 
 
 def handle(args: argparse.Namespace) -> int:
-    from vcrl.core.executor import parse_ray_address, require_ray
+    from vcrl.core.executor import parse_ray_address, require_executor
     from vcrl.training.loop import Silent, TrainConfig, run_training
 
     ray_address = parse_ray_address(args.ray_address)
-    if args.executor == "ray":
-        require_ray()
+    require_executor(args.executor)
     config = TrainConfig(
         mission=args.mission,
         out=args.out,

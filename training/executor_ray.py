@@ -1,7 +1,10 @@
 """The Ray backend of the executor seam (`vcrl.core.executor`): jobs run as Ray tasks, here or on a cluster.
 
 `RayExecutor` is a `concurrent.futures.Executor`, so anything that takes an executor (the
-training loop, the SIL harness) runs on Ray unchanged. Ray's own patterns:
+training loop, the SIL harness) runs on Ray unchanged. It is plugged into the seam as the
+executor kind `ray` (`BACKEND`, entry-point group `vcrl.executors` in pyproject.toml): callers
+ask `make_executor("ray", ...)` for it and never import this module, which is how `vcrl sil`
+runs on Ray although `vcrl.sil` may not import `vcrl.training`. Ray's own patterns:
 
 - results in completion order: a dispatcher thread waits on the tasks in flight with
   `ray.wait` and completes each future as its task finishes;
@@ -17,7 +20,8 @@ training loop, the SIL harness) runs on Ray unchanged. Ray's own patterns:
 
 Nothing here touches a job's outputs: a job writes them atomically (or sets aside what a lost
 attempt left) and its caller commits a result only once it is in. This is the one module of
-vcrl that imports `ray`, and only inside functions: importing it costs nothing without Ray.
+vcrl that imports `ray`, and only inside functions: importing it costs nothing without Ray
+(nor loads torch: `vcrl.training` itself imports only `os`).
 """
 
 from __future__ import annotations
@@ -30,7 +34,15 @@ from concurrent.futures import CancelledError, Executor, Future
 from dataclasses import dataclass, replace
 from typing import Any, TextIO
 
-from vcrl.core.executor import LOCAL_RAY, PLAIN, ExecutorError, WorkerFailure, WorkerLost, WorkerSetup
+from vcrl.core.executor import (
+    LOCAL_RAY,
+    PLAIN,
+    ExecutorBackend,
+    ExecutorError,
+    WorkerFailure,
+    WorkerLost,
+    WorkerSetup,
+)
 
 
 def _run_task(setup: WorkerSetup, fn: Callable[..., Any], args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
@@ -245,3 +257,22 @@ class RayExecutor(Executor):
                 return
         msg = f"{item.describe()}: the worker died {item.attempt} time(s), last: {error}"
         item.future.set_exception(WorkerLost(msg))
+
+
+class RayBackend:
+    """The seam's kind `ray`: `RayExecutor`s, refused up front where Ray is not installed."""
+
+    def require(self) -> None:
+        from importlib.util import find_spec
+
+        if find_spec("ray") is None:
+            msg = "--executor ray: Ray is not installed (pip install 'vcrl[cluster]')"
+            raise ExecutorError(msg)
+
+    def connect(self, workers: int | None, address: str | None, setup: WorkerSetup) -> Executor:
+        """Joined to `address` (`auto`, `HOST:PORT`; None: a new Ray here), `workers` tasks in flight at most."""
+        return RayExecutor(address, max_pending=workers, setup=setup).setup()
+
+
+BACKEND: ExecutorBackend = RayBackend()
+"""What the `vcrl.executors` entry point `ray` names."""

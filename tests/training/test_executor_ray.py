@@ -1,7 +1,8 @@
 """The Ray backend of the executor seam against a real Ray: the session's head node (tests/fixtures/raycluster.py), no mock.
 
 Completion order, the cap on tasks in flight, the declared CPUs and the setup each task
-gets, a killed worker recorded and retried, a job's own error raised and not retried.
+gets, a killed worker recorded and retried, a job's own error raised and not retried, and
+the backend reached through the seam by its kind, as `vcrl sil` reaches it.
 """
 
 from __future__ import annotations
@@ -16,8 +17,18 @@ from pathlib import Path
 import pytest
 
 from vcrl.core.errors import ConfigError
-from vcrl.core.executor import WorkerLost, WorkerSetup, make_executor, open_channel, run_completed
-from vcrl.core.executor_ray import RayExecutor
+from vcrl.core.executor import (
+    WorkerLost,
+    WorkerSetup,
+    backend,
+    executor_kinds,
+    make_executor,
+    open_channel,
+    require_executor,
+    run_completed,
+)
+from vcrl.training import executor_ray
+from vcrl.training.executor_ray import RayExecutor
 
 # Ray is not imported at module level: it reads its token settings when first imported, after `ray_cluster` set them.
 
@@ -171,9 +182,16 @@ def test_a_channel_carries_messages_from_ray_tasks(executor: RayExecutor) -> Non
 
 
 def test_make_executor_joins_the_cluster(ray_cluster: str) -> None:
-    ex = make_executor("ray", workers=3, ray_address=ray_cluster)
+    ex = make_executor("ray", workers=3, address=ray_cluster)
     try:
         assert isinstance(ex, RayExecutor) and ex.max_pending == 3
         assert ex.submit(_quick, "x").result(timeout=300) == "quick"
     finally:
         ex.shutdown()
+
+
+def test_the_seams_kind_ray_is_this_backend() -> None:
+    """The entry point pyproject.toml declares, as installed: what `vcrl sil` and `vcrl train` get for `ray`."""
+    assert "ray" in executor_kinds()
+    assert backend("ray") is executor_ray.BACKEND
+    require_executor("ray")  # Ray is installed here

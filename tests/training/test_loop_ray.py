@@ -3,7 +3,7 @@
 A training task declares one CPU and runs one torch thread in the reproducible environment;
 a fork-mission run on Ray gives the same models, estimates and plan as the serial reference,
 and so does a run whose driver was SIGKILLed half-way and rerun. The executor's own mechanics
-are tested in tests/core/test_executor_ray.py.
+are tested in tests/training/test_executor_ray.py.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from vcrl.core.executor_ray import RayExecutor
 from vcrl.core.rundir import Job, RunDir
 from vcrl.training import REPRODUCIBLE_ENV
+from vcrl.training.executor_ray import RayExecutor
 from vcrl.training.loop import Silent, TrainConfig, run_training
 from vcrl.training.workers import torch_worker
 
@@ -127,6 +127,25 @@ def test_a_driver_killed_mid_run_resumes_on_ray_to_the_same_plan(head: str, fork
     assert json.loads((out / "state.json").read_text())["status"] == "running"
     subprocess.run(_cli(mission, out, head), cwd=ROOT, check=True, capture_output=True, timeout=900)
     assert fingerprint(out) == fingerprint(fork_reference)
+
+
+WITHOUT_RAY = """
+import sys
+sys.modules["ray"] = None  # as where the cluster extra is not installed: find_spec('ray') is None
+from vcrl.core.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_ray_not_installed_is_one_line_and_exit_2_before_the_run_directory(tmp_path: Path) -> None:
+    mission = write_fork(tmp_path / "fork.yaml")
+    done = subprocess.run(
+        [sys.executable, "-c", WITHOUT_RAY, "train", str(mission), "--out", str(tmp_path / "run"), "--executor", "ray"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == ["error: --executor ray: Ray is not installed (pip install 'vcrl[cluster]')"]
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_bad_ray_address_is_one_line_and_exit_2(tmp_path: Path) -> None:
