@@ -1,21 +1,29 @@
-"""The executor seam: jobs run the same through the serial executor and the local process pool."""
+"""The executor seam: jobs run the same through the serial executor and the local process pool,
+and a backend another package registers is loaded by its kind only when that kind is asked for."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
+import sys
+from concurrent.futures import Executor
+from importlib.metadata import EntryPoint
 
 import pytest
 
 from vcrl.core.errors import ConfigError
 from vcrl.core.executor import (
+    BACKEND_GROUP,
     ExecutorError,
     SerialExecutor,
     WorkerSetup,
     available_cores,
+    executor_kinds,
     local_executor,
     make_executor,
     open_channel,
     parse_ray_address,
+    require_executor,
     run_all,
     run_completed,
     worker_failures,
@@ -153,3 +161,73 @@ def test_a_channel_carries_messages_from_pool_workers_to_the_driver() -> None:
     _report(serial)
     assert serial.get_nowait() == ("job", os.getpid())
     close()
+
+
+class ProbeBackend:
+    """A backend plugged in as a package would: it records what the seam asked of it."""
+
+    def __init__(self) -> None:
+        self.connected: list[tuple[int | None, str | None, WorkerSetup]] = []
+        self.missing: str | None = None
+
+    def require(self) -> None:
+        if self.missing is not None:
+            raise ExecutorError(self.missing)
+
+    def connect(self, workers: int | None, address: str | None, setup: WorkerSetup) -> Executor:
+        self.connected.append((workers, address, setup))
+        return SerialExecutor()
+
+
+PROBE = ProbeBackend()
+
+
+@pytest.fixture
+def probe_plugged_in(monkeypatch: pytest.MonkeyPatch) -> ProbeBackend:
+    """The backends installed here replaced by the probe alone, as its own entry point."""
+    entry = EntryPoint(name="probe", value=f"{__name__}:PROBE", group=BACKEND_GROUP)
+    real = importlib.metadata.entry_points
+    monkeypatch.setattr(importlib.metadata, "entry_points",
+                        lambda **kw: [entry] if kw == {"group": BACKEND_GROUP} else real(**kw))
+    PROBE.connected.clear()
+    PROBE.missing = None
+    return PROBE
+
+
+def test_a_registered_backend_is_made_by_its_kind(probe_plugged_in: ProbeBackend) -> None:
+    assert executor_kinds() == ("local", "serial", "probe")
+    setup = WorkerSetup(threads=2)
+    executor = make_executor("probe", 3, "head:1", setup)
+    assert isinstance(executor, SerialExecutor)
+    assert probe_plugged_in.connected == [(3, "head:1", setup)]
+    assert run_all(executor, _square, [2, 3]) == [4, 9]
+
+
+def test_a_backend_that_cannot_run_here_is_refused_up_front(probe_plugged_in: ProbeBackend) -> None:
+    require_executor("probe")
+    probe_plugged_in.missing = "--executor probe: not installed"
+    with pytest.raises(ExecutorError) as raised:
+        require_executor("probe")
+    assert str(raised.value) == "--executor probe: not installed"
+    require_executor("local")  # the built-in kinds need nothing
+    require_executor("serial")
+    assert probe_plugged_in.connected == []  # checking connects nothing
+
+
+def test_a_kind_nobody_registered_is_bad_input(probe_plugged_in: ProbeBackend) -> None:
+    for ask in (lambda: make_executor("ray"), lambda: require_executor("ray")):
+        with pytest.raises(ExecutorError) as raised:
+            ask()
+        assert str(raised.value) == "executor: expected one of local, serial, probe, got 'ray'"
+        assert raised.value.exit_code == 2
+
+
+def test_the_seam_loads_no_backend_until_one_is_asked_for() -> None:
+    """Making a local pool or listing the kinds imports no backend module (nor, so, a package above core)."""
+    import subprocess
+
+    code = ("import sys\nfrom vcrl.core.executor import executor_kinds, make_executor\n"
+            "make_executor('serial'); make_executor('local', 1).shutdown(); kinds = executor_kinds()\n"
+            "print(kinds, sorted(m for m in sys.modules if m.startswith(('vcrl.training', 'vcrl.sil', 'ray'))))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
+    assert out.stdout.strip() == "('local', 'serial', 'ray') []"

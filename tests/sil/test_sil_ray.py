@@ -220,3 +220,22 @@ def test_bad_ray_options_are_one_line_and_exit_2_before_anything_runs(extra: tup
     assert done.returncode == 2
     assert done.stderr.strip().splitlines() == [line]
     assert not (tmp_path / "out").exists()
+
+
+WITHOUT_RAY = """
+import sys
+sys.modules["ray"] = None  # as where the cluster extra is not installed: find_spec('ray') is None
+from vcrl.core.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.timeout(120)
+def test_ray_not_installed_is_one_line_and_exit_2_before_anything_runs(short_bundles: dict[str, Path],
+                                                                       short_mission: Path, tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-c", WITHOUT_RAY, "sil", str(short_bundles["one"]), "--mission",
+                           str(short_mission), "--out", str(tmp_path / "out"), "--executor", "ray"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=100)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == ["error: --executor ray: Ray is not installed (pip install 'vcrl[cluster]')"]
+    assert not (tmp_path / "out").exists()
