@@ -50,7 +50,7 @@ class HarnessConfig:
     jobs: int = 1
     """Runs at once (each its own vehicle and daemon); on Ray, the cap on runs in flight."""
     executor: str = "local"
-    """`local`: runs supervised by threads of this process; `ray`: each run one Ray task (`vcrl.core.executor_ray`)."""
+    """`local`: runs supervised by threads of this process; `ray`: each run one Ray task (the executor seam's Ray backend)."""
     physics_hz: float = 240.0
     """The vehicle's physics step rate (`vcrl sil-vehicle --physics-hz`); 240 Hz is pybullet's own
     default and the rate the SIL's fidelity figures are measured at (docs/sil-vehicle.md)."""
