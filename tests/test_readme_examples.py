@@ -64,11 +64,11 @@ EXAMPLES: dict[str, Instead | CoveredBy | Background] = {
         Instead("vcrl train missions/fork.yaml --out runs/warthog --seed 0 --quiet"),
     "vcrl train missions/warthog-barricade.yaml --out runs/barricade --reuse runs/warthog":
         Instead("vcrl train missions/fork.yaml --out runs/barricade --reuse runs/warthog --quiet"),
-    "pip install -c constraints.txt -e '.[cluster]'": CoveredBy("tests/training/test_ray_executor.py"),
+    "pip install -c constraints.txt -e '.[cluster]'": CoveredBy("tests/training/test_loop_ray.py"),
     "vcrl train missions/warthog.yaml --out runs/warthog --seed 0 --executor ray                      "
-    "# a private Ray on this machine": CoveredBy("tests/training/test_ray_executor.py"),
+    "# a private Ray on this machine": CoveredBy("tests/training/test_loop_ray.py"),
     "vcrl train missions/warthog.yaml --out /shared/runs/warthog --executor ray --ray-address auto    "
-    "# the cluster this node is in": CoveredBy("tests/training/test_ray_executor.py"),
+    "# the cluster this node is in": CoveredBy("tests/training/test_loop_ray.py"),
     "vcrl sil bundles/warthog --runs 2 --executor ray --out sil-ray                     # each run one Ray task here":
         CoveredBy("tests/sil/test_sil_ray.py::test_a_batch_on_ray_equals_the_local_batch"),
     "vcrl sil bundles/warthog --certify --executor ray --ray-address auto --out /shared/sil   # on the cluster":
