@@ -21,7 +21,8 @@ runs on Ray although `vcrl.sil` may not import `vcrl.training`. Ray's own patter
 Nothing here touches a job's outputs: a job writes them atomically (or sets aside what a lost
 attempt left) and its caller commits a result only once it is in. This is the one module of
 vcrl that imports `ray`, and only inside functions: importing it costs nothing without Ray
-(nor loads torch: `vcrl.training` itself imports only `os`).
+(nor torch: importing `vcrl.training` only sets its `REPRODUCIBLE_ENV` variables, which a SIL
+run's children inherit on Ray and ignore).
 """
 
 from __future__ import annotations
