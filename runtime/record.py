@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import enum
 import json
 import math
@@ -213,6 +214,8 @@ class FlightRecorder:
             if not self._opened:
                 msg = f"{self.path}: the flight record is not open"
                 raise RuntimeError(msg)
+            if self.error is not None and not self._closing:
+                self._dropped += 1  # offered after a write error: counted, as the record's summary says
             return
         queue = self._queue
         if len(queue) >= self.queue_size:
@@ -285,6 +288,9 @@ class FlightRecorder:
     def close(self) -> RecordSummary:
         """Stop accepting, write everything queued and the closing event, finish the bag. Idempotent."""
         if self._summary is not None:
+            if not self._closing:  # it failed before: what was offered since is counted as dropped
+                self._closing = True
+                self._summary = dataclasses.replace(self._summary, dropped=self._dropped)
             return self._summary
         if self._state is None:
             msg = f"{self.path}: the flight record was never opened"

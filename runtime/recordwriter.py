@@ -140,12 +140,22 @@ class WriterProcess:
         """Hand a batch to the child; False (and `error` set) if it no longer takes any."""
         return self._frame(list(messages))
 
-    def _frame(self, item: object) -> bool:
+    def _frame(self, item: list[tuple[int, int, Any]] | tuple[str, int]) -> bool:
         child = self._child
         assert child is not None and child.stdin is not None
         if self.error is not None:
             return False
-        data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # a value pickle cannot take: sent as the JSON it would be written as
+            assert isinstance(item, list)
+            try:
+                data = pickle.dumps([(c, s, p if c in (_ODOM, _CMD) else json.loads(_JSON.encode(p))) for c, s, p in item],
+                                    protocol=pickle.HIGHEST_PROTOCOL)
+            except Exception as exc:  # not even that: the record stops (the child keeps what it has)
+                self._end()
+                self.error = f"{type(exc).__name__}: {exc}"
+                return False
         try:
             child.stdin.write(_FRAME.pack(len(data)) + data)
             child.stdin.flush()
