@@ -9,14 +9,12 @@ in one process, each repeated and the best taken:
 - read: `sil.bags` reading the odometry into a track (raw + conversion);
 - replay: `prepare_replay` + `replay` (read, convert, then per tick the runtime's
   ControlTick: safety monitor, state machine, observation, ONNX policy), as fast as
-  possible; also with the output flight record written (`--out`): by the writer
-  process `vcrl replay` uses, and (`*_in_process`) in the replay's own thread.
+  possible; also with the output flight record written (`--out`).
 
 Figures are odometry messages per second; `ratio_*` is replay throughput over raw
 read throughput. Goal (issue 9): >= 20,000 odometry messages/s through the full path; issue 18:
 the same with the output record written, beside the run without it. The `cpu_*` figures are the
-same runs timed in CPU time, this process's and the writer process's (a shared machine's wall clock
-counts other processes);
+same runs timed in this process's CPU time (a shared machine's wall clock counts other processes);
 the 1-minute load average before and after the run goes beside them.
 
 `memory`: peak RSS of `vcrl replay` in its own process on 600-message bags with a stray zero stamp,
@@ -33,14 +31,6 @@ from typing import Any
 
 NAME = "replay"
 SOUTH = ["start", "west", "south-west", "south", "south-east", "east", "goal"]
-
-
-def _cpu() -> float:
-    """CPU seconds of this process and of its waited-for children (the record's writer process)."""
-    import resource
-
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return time.process_time() + children.ru_utime + children.ru_stime
 
 
 def _best(repeats: int, work: Any, clock: Any = time.perf_counter) -> tuple[float, Any]:
@@ -66,7 +56,6 @@ def _raw_read(path: Path) -> int:
 def _case(directory: Path, bundle: Any, rate_hz: float, repeats: int) -> dict[str, object]:
     from tests.sil.bagfactory import odometry_stream, route, write_bag
     from vcrl.core.mission import load_mission
-    from vcrl.runtime.record import WriteMode
     from vcrl.sil.bags import open_bag
     from vcrl.sil.replay import open_replay_record, prepare_replay, replay
 
@@ -85,23 +74,21 @@ def _case(directory: Path, bundle: Any, rate_hz: float, repeats: int) -> dict[st
     replay_s, result = _best(repeats, lambda: replay(prepare_replay(bag, initial), bundle))
     assert result.final_state.value == "succeeded", result.result_reason
 
-    outputs = iter(range(4 * repeats))
+    outputs = iter(range(2 * repeats))
 
-    def with_record(mode: Any = None) -> Any:
+    def with_record() -> Any:
         inp = prepare_replay(bag, initial)
-        recorder = open_replay_record(directory / f"out-{rate_hz:g}-{next(outputs)}", inp, bundle, mode=mode)
+        recorder = open_replay_record(directory / f"out-{rate_hz:g}-{next(outputs)}", inp, bundle)
         try:
             return replay(inp, bundle, recorder=recorder)
         finally:
             recorder.close()
 
     record_s, _ = _best(repeats, with_record)
-    in_process_s, _ = _best(repeats, lambda: with_record(WriteMode.CALLER))
-    # The same runs in CPU time, this process's and its children's (the writer process): on a shared
-    # machine the wall clock also counts the time other processes held the cores.
-    replay_cpu_s, _ = _best(repeats, lambda: replay(prepare_replay(bag, initial), bundle), _cpu)
-    record_cpu_s, _ = _best(repeats, with_record, _cpu)
-    in_process_cpu_s, _ = _best(repeats, lambda: with_record(WriteMode.CALLER), _cpu)
+    # The same two runs in CPU time of this process: on a shared machine the wall clock also counts
+    # the time other processes held the cores, which says nothing about the replay.
+    replay_cpu_s, _ = _best(repeats, lambda: replay(prepare_replay(bag, initial), bundle), time.process_time)
+    record_cpu_s, _ = _best(repeats, with_record, time.process_time)
     ticks = len(result.t)
     timings = result.timings
     return {
@@ -123,10 +110,6 @@ def _case(directory: Path, bundle: Any, rate_hz: float, repeats: int) -> dict[st
         "cpu_replay_msgs_per_s": messages / replay_cpu_s,
         "cpu_replay_with_record_msgs_per_s": messages / record_cpu_s,
         "cpu_record_over_replay": replay_cpu_s / record_cpu_s,
-        # The record written in this process (WriteMode.CALLER) instead of the writer process.
-        "replay_with_record_in_process_msgs_per_s": messages / in_process_s,
-        "cpu_replay_with_record_in_process_msgs_per_s": messages / in_process_cpu_s,
-        "ratio_writer_process_to_in_process": in_process_s / record_s,
         "with_record_meets_20k_goal": messages / record_s >= 20_000,
         "cpu_with_record_meets_20k_goal": messages / record_cpu_s >= 20_000,
     }

@@ -49,11 +49,11 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
-import enum
 import json
 import math
 import os
 import shutil
+import struct
 import threading
 import time
 from collections.abc import Iterator, Mapping
@@ -66,32 +66,20 @@ import numpy as np
 from vcrl.core.errors import ConfigError
 from vcrl.runtime import mcapio
 from vcrl.runtime.bagwriter import BagWriter, message_record
-from vcrl.runtime.recordwriter import (
-    CHANNELS,
-    CMD_TOPIC,
-    DIAGNOSTICS_TOPIC,
-    EVENTS_TOPIC,
-    ODOM_TOPIC,
-    ODOM_TYPE,
-    RECORD_CLOSED,
-    STRING_TYPE,
-    TOPICS,
-    TWIST_TYPE,
-    WriterProcess,
-    close_record,
-    encode,
-    written_by_topic,
-)
 
 if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
 
-__all__ = [
-    "CHANNELS", "CMD_TOPIC", "DIAGNOSTICS_FIELDS", "DIAGNOSTICS_TOPIC", "EVENTS_TOPIC", "EVENT_FIELDS", "ODOM_TOPIC",
-    "ODOM_TYPE", "RECORD_CLOSED", "SINGLE_FILE_SUFFIX", "STAGING_SUFFIX", "STRING_TYPE", "TOPICS", "TWIST_TYPE",
-    "CommandSample", "FlightRecord", "FlightRecorder", "OdomSample", "RecordSummary", "RecoveryReport", "WriteMode",
-    "finish_single_file", "read_record", "recover", "staging_directory",
-]
+ODOM_TOPIC = "/odom"
+CMD_TOPIC = "/cmd_vel"
+EVENTS_TOPIC = "/vcrl/events"
+DIAGNOSTICS_TOPIC = "/vcrl/diagnostics"
+ODOM_TYPE = "nav_msgs/msg/Odometry"
+TWIST_TYPE = "geometry_msgs/msg/Twist"
+STRING_TYPE = "std_msgs/msg/String"
+TOPICS = {ODOM_TOPIC: ODOM_TYPE, CMD_TOPIC: TWIST_TYPE, EVENTS_TOPIC: STRING_TYPE, DIAGNOSTICS_TOPIC: STRING_TYPE}
+SITE_FRAME = "site"
+BODY_FRAME = "base_link"
 
 EVENT_FIELDS = ("stamp", "from", "to", "subtask", "reason", "detail")
 """An event: bag time (int ns), state before and after (or null), active subtask, a reason code, detail."""
@@ -103,6 +91,12 @@ DIAGNOSTICS_FIELDS = (
 inference and send times (us), state, subtask (or null), observation (8 floats or null), command
 [v, omega], the index in /odom of the telemetry sample the tick used (null before the first), and
 the recorder's drop count."""
+RECORD_CLOSED = "record_closed"
+
+
+
+CHANNELS = {topic: n for n, topic in enumerate(TOPICS, 1)}
+"""Topic -> its MCAP channel id in every record (the order of `TOPICS`)."""
 _ODOM, _CMD, _EVENTS, _DIAGNOSTICS = (CHANNELS[t] for t in (ODOM_TOPIC, CMD_TOPIC, EVENTS_TOPIC, DIAGNOSTICS_TOPIC))
 
 
@@ -123,20 +117,6 @@ def _jsonable(values: Mapping[str, object]) -> dict[str, object]:
         if type(value) is np.ndarray:
             payload[key] = value.tolist()
     return payload
-
-
-class WriteMode(enum.Enum):
-    """Where a recorder encodes and writes its messages."""
-
-    THREAD = "thread"
-    """A writer thread beside the caller, flushing a chunk every `flush_interval`: the daemon's
-    loop only appends to a queue and never waits for the disk."""
-    CALLER = "caller"
-    """The caller's own thread, a batch at a time: no second thread to hand the GIL to (each
-    hand-off a trip through the OS scheduler, costlier than the writing)."""
-    PROCESS = "process"
-    """A writer process fed batches over a pipe (`runtime.recordwriter`): a replay, far faster than
-    real time, then encodes its record on another core (about half its time in one process)."""
 
 
 _Queued = tuple[int, int, Any]
@@ -164,12 +144,14 @@ class FlightRecorder:
     """
 
     def __init__(
-        self, path: str | Path, queue_size: int = 4096, flush_interval: float = 1.0, *,
-        mode: WriteMode = WriteMode.THREAD, clock_offset: float = 0.0,
+        self, path: str | Path, queue_size: int = 4096, flush_interval: float = 1.0, *, background: bool = True,
+        clock_offset: float = 0.0,
     ) -> None:
-        """`mode`: where the writing happens (`WriteMode`). `clock_offset` (s) is added to every
-        stamp passed in: a replay passes seconds from its bag's first message and writes them on
-        the bag's own clock."""
+        """`background=False` writes in the caller's thread, a batch at a time, with no writer thread:
+        for a replay, which has no deadline to protect and where handing the GIL between two threads
+        (each hand-off a trip through the OS scheduler) cost more than the writing itself.
+        `clock_offset` (s) is added to every stamp passed in: a replay passes seconds from its bag's
+        first message and writes them on the bag's own clock."""
         if queue_size < 1:
             msg = f"FlightRecorder: queue_size: expected >= 1, got {queue_size}"
             raise ValueError(msg)
@@ -178,10 +160,7 @@ class FlightRecorder:
         """Where the rosbag2 directory is written: the path itself, or beside an `X.mcap` target."""
         self.queue_size = queue_size
         self.flush_interval = flush_interval
-        self.mode = mode
-        self._batch = {WriteMode.THREAD: 0, WriteMode.CALLER: 4096, WriteMode.PROCESS: 1024}[mode]
-        """Messages queued before they are written (CALLER) or sent (PROCESS): bounds the memory and,
-        for the writer process, keeps it busy while the caller goes on."""
+        self.background = background
         self.clock_offset = clock_offset
         self._state: _WriteState | None = None
         # A deque with a length check: appending is one atomic operation, no lock on the loop's path.
@@ -222,7 +201,7 @@ class FlightRecorder:
             self._dropped += 1
             return
         queue.append(message)
-        if self._batch and len(queue) >= self._batch:
+        if not self.background and len(queue) >= _BATCH:
             self._write_now()
 
     def odom(self, stamp: float, x: float, y: float, psi: float, v: float, omega: float) -> None:
@@ -267,20 +246,16 @@ class FlightRecorder:
         if not self.path.parent.is_dir():
             msg = f"{self.path}: flight record: expected an existing parent directory, got {self.path.parent}"
             raise ConfigError(msg)
-        if self.mode is WriteMode.PROCESS:
-            state = _WriteState(None, WriterProcess(self._directory).open())
-        else:
-            writer = BagWriter(self._directory, TOPICS)
-            try:
-                writer.open()
-            except OSError as exc:
-                msg = f"{self.path}: flight record: cannot create it: {exc.strerror or exc}"
-                raise ConfigError(msg) from exc
-            state = _WriteState(writer, None, next_flush=time.monotonic() + self.flush_interval)
+        writer = BagWriter(self._directory, TOPICS)
+        try:
+            writer.open()
+        except OSError as exc:
+            msg = f"{self.path}: flight record: cannot create it: {exc.strerror or exc}"
+            raise ConfigError(msg) from exc
         self._opened = True
         self._accepting = True
-        self._state = state
-        if self.mode is WriteMode.THREAD:
+        self._state = _WriteState(writer, next_flush=time.monotonic() + self.flush_interval)
+        if self.background:
             self._thread = threading.Thread(target=self._write_loop, name="flight-record", daemon=True)
             self._thread.start()
         return self
@@ -316,7 +291,7 @@ class FlightRecorder:
     def _write_loop(self) -> None:
         """The writer thread: drain the queue as it fills, flush a chunk every `flush_interval`."""
         state = self._state
-        assert state is not None and state.writer is not None
+        assert state is not None
         try:
             while True:
                 closing = self._closing  # read before draining, so nothing queued before close is missed
@@ -332,94 +307,129 @@ class FlightRecorder:
                 self._wake.clear()
             self._finish(state)
         except Exception as exc:  # disk full, bad value: stop recording, never the mission
-            self._fail(state, f"{type(exc).__name__}: {exc}")
+            self._fail(state, exc)
 
     def _write_now(self, *, finish: bool = False) -> None:
-        """Without a writer thread: write (or send) what is queued, and finish the bag, from the caller's thread."""
+        """Without a writer thread: write what is queued (and finish the bag) in the caller's thread."""
         state = self._state
         assert state is not None
         batch = list(self._queue)
         self._queue.clear()
-        if state.process is not None:
-            if not state.process.send(batch):
-                self._dropped += len(batch)
-                self._fail(state, state.process.error)
-            elif finish:
-                self._finish(state)
-            return
-        writer = state.writer
-        assert writer is not None
-        done = sum(writer.written.values())
+        done = sum(state.writer.written.values())
         try:
-            writer.write_many([(channel, stamp, encode(channel, stamp, payload)) for channel, stamp, payload in batch])
+            state.writer.write_many([(channel, stamp, _encode(channel, stamp, payload))
+                                     for channel, stamp, payload in batch])
             state.pending += len(batch)
         except Exception as exc:  # as in the thread: the record stops, the caller goes on
-            self._dropped += len(batch) - (sum(writer.written.values()) - done)  # what the batch did not write
-            self._fail(state, f"{type(exc).__name__}: {exc}")
+            self._dropped += len(batch) - (sum(state.writer.written.values()) - done)  # what the batch did not write
+            self._fail(state, exc)
             return
         if finish:
             try:
                 self._finish(state)
             except Exception as exc:
-                self._fail(state, f"{type(exc).__name__}: {exc}")
+                self._fail(state, exc)
 
     def _drain(self, state: _WriteState) -> None:
-        assert state.writer is not None
         write = state.writer.write
         while self._queue:
             channel, stamp, payload = self._queue.popleft()
-            write(channel, stamp, encode(channel, stamp, payload))
+            write(channel, stamp, _encode(channel, stamp, payload))
             state.pending += 1
             # Hand the GIL back after each message: the 80 Hz loop waking up mid-burst
             # then waits for one message's encoding (~20 us), not for the whole burst.
             time.sleep(0)
 
     def _finish(self, state: _WriteState) -> None:
-        if state.process is not None:
-            written = state.process.close(self._dropped)
-            if state.process.error is not None:
-                self._fail(state, state.process.error)
-                return
-        else:
-            assert state.writer is not None
-            close_record(state.writer, self._dropped)
-            written = written_by_topic(state.writer)
+        writer = state.writer
+        last = writer.last_stamp or time.time_ns()
+        closing_event = {"stamp": last, "from": None, "to": None, "subtask": None, "reason": RECORD_CLOSED,
+                         "detail": {"dropped": self._dropped, "written": self._written(writer)}}
+        writer.write(_EVENTS, last, _encode(_EVENTS, last, closing_event))
+        writer.close()
         self._flushed += state.pending + 1
         # A call racing close() (past the open check, appended after the last drain) is counted.
         self._dropped += len(self._queue)
         if self._directory != self.path:
             finish_single_file(self._directory, self.path)
-        self._summary = RecordSummary(self.path, written, self._dropped, None)
+        self._summary = RecordSummary(self.path, self._written(writer), self._dropped, None)
 
-    def _fail(self, state: _WriteState, error: str | None) -> None:
-        self.error = error = error or "the record writer stopped"
+    @staticmethod
+    def _written(writer: BagWriter) -> dict[str, int]:
+        written = writer.written
+        return {topic: written[channel.id] for topic, channel in writer.channels.items()}
+
+    def _fail(self, state: _WriteState, exc: Exception) -> None:
+        error = f"{type(exc).__name__}: {exc}"
+        self.error = error
         self._accepting = False
         self._dropped += len(self._queue)
         self._queue.clear()
-        if state.process is not None:
-            state.process.kill()
-            written = state.process.written
-        else:
-            assert state.writer is not None
-            with contextlib.suppress(Exception):
-                state.writer.abort()
-            written = written_by_topic(state.writer)
+        with contextlib.suppress(Exception):
+            state.writer.abort()
         # The directory stays where it is: `recover` rebuilds it from its flushed chunks.
-        self._summary = RecordSummary(self._directory, written, self._dropped, error)
+        self._summary = RecordSummary(self._directory, self._written(state.writer), self._dropped, error)
+
+
+_BATCH = 4096
+"""Messages queued before a recorder without a writer thread writes them (bounds its memory)."""
 
 
 @dataclass
 class _WriteState:
-    """The open bag (or the process writing it) and what has been written."""
+    """The open bag and what the writer has done with it."""
 
-    writer: BagWriter | None
-    """The bag, written in this process (THREAD, CALLER)."""
-    process: WriterProcess | None
-    """The writer process (PROCESS)."""
+    writer: BagWriter
     pending: int = 0
     """Written since the last flushed chunk."""
     next_flush: float = 0.0
     """Monotonic time of the next periodic flush (the writer thread's)."""
+
+
+_JSON = json.JSONEncoder(allow_nan=True, separators=(",", ":"), default=str)
+"""What `json.dumps(..., allow_nan=True, separators=(",", ":"), default=str)` builds anew at every call."""
+
+_CDR_LE = b"\x00\x01\x00\x00"
+"""Encapsulation header: CDR, little-endian."""
+
+
+def _cdr_string(text: str) -> bytes:
+    """A CDR string field: u32 length with the NUL, the UTF-8 bytes, the NUL."""
+    data = text.encode("utf-8")
+    return struct.pack("<I", len(data) + 1) + data + b"\x00"
+
+
+# After the stamp: frame_id (u32 length + "site\0", padded to 4), child_frame_id (padded so the
+# doubles start 8-aligned from the payload), then pose, its covariance (zeros), twist, its covariance.
+_FRAMES = _cdr_string(SITE_FRAME) + b"\x00" * 3 + _cdr_string(BODY_FRAME) + b"\x00" * 6
+_ODOM_LENGTH = len(_CDR_LE) + 8 + len(_FRAMES) + 7 * 8 + 288 + 6 * 8 + 288
+_ODOM_RECORD = struct.Struct(f"<BQHIQQ4siI{len(_FRAMES)}s7d288x6d288x")
+"""A whole MCAP Message record of /odom: `bagwriter.MESSAGE_HEADER`, then its CDR, in one pack."""
+_TWIST_RECORD = struct.Struct("<BQHIQQ4s6d")
+_STRING_RECORD = struct.Struct("<BQHIQQ4sI")
+
+
+def _encode(channel: int, stamp: int, payload: Any) -> bytes:
+    """The MCAP Message record (header and CDR) of a queued message.
+
+    The CDR is packed directly with `struct` (the layouts are fixed): a tenth of the type
+    store's generic serializer for Odometry (tests/runtime/test_record_encoding.py checks
+    the bytes equal its serialization).
+    """
+    if channel == _ODOM:
+        x, y, psi, v, omega = payload
+        sec, nanosec = divmod(stamp, 1_000_000_000)
+        half = psi / 2.0
+        return _ODOM_RECORD.pack(
+            0x05, 22 + _ODOM_LENGTH, channel, 0, stamp, stamp, _CDR_LE, sec, nanosec, _FRAMES,
+            x, y, 0.0, 0.0, 0.0, math.sin(half), math.cos(half), v, 0.0, 0.0, 0.0, 0.0, omega,
+        )
+    if channel == _CMD:
+        v, omega = payload
+        return _TWIST_RECORD.pack(0x05, 22 + 52, channel, 0, stamp, stamp, _CDR_LE, v, 0.0, 0.0, 0.0, 0.0, omega)
+    text = _JSON.encode(payload).encode("utf-8")
+    # std_msgs/String: the CDR header, then the string's length with its NUL, the text, the NUL.
+    return _STRING_RECORD.pack(0x05, 22 + 9 + len(text), channel, 0, stamp, stamp, _CDR_LE, len(text) + 1) + text + b"\x00"
 
 
 # --- reading -----------------------------------------------------------------------------------

@@ -52,7 +52,7 @@ from vcrl.core.observation import OBS_NAMES
 from vcrl.runtime.daemon import build_mission
 from vcrl.runtime.loop import ControlTick, TickRecorder, TickTimings
 from vcrl.runtime.mission import MissionConfig, MissionState, TickOutput
-from vcrl.runtime.record import DIAGNOSTICS_TOPIC, EVENTS_TOPIC, STRING_TYPE, FlightRecorder, WriteMode
+from vcrl.runtime.record import DIAGNOSTICS_TOPIC, EVENTS_TOPIC, STRING_TYPE, FlightRecorder
 from vcrl.runtime.safety import SafetyConfig, SafetyMonitor
 from vcrl.runtime.telemetry import Telemetry, VehicleStatus
 from vcrl.sil.assess import Poses, first_pose_alignment
@@ -741,18 +741,16 @@ def replay_record_path(out: str | Path) -> Path:
     return out
 
 
-def open_replay_record(out: str | Path, inp: ReplayInput, bundle: Any, *, mode: WriteMode | None = None) -> FlightRecorder:
+def open_replay_record(out: str | Path, inp: ReplayInput, bundle: Any) -> FlightRecorder:
     """A runtime `FlightRecorder` for the replay's output (`replay_record_path`), stamped on the input bag's clock.
 
     The replay's output is a flight record like the daemon's: /odom (the odometry the
-    runtime used, in the site frame), /cmd_vel, /vcrl/events, /vcrl/diagnostics. `mode`: where it is
-    written (default: a writer process, `WriteMode.PROCESS`).
+    runtime used, in the site frame), /cmd_vel, /vcrl/events, /vcrl/diagnostics.
     """
     final = replay_record_path(out)
-    # Replays run far faster than real time: the record is encoded and written by a writer process
-    # on another core, fed a batch at a time (no drops). The recorder applies the naming rule
-    # (runtime.record.staging_directory): X.mcap is one file.
-    recorder = FlightRecorder(final, queue_size=1 << 22, mode=mode or WriteMode.PROCESS, clock_offset=inp.origin_ns / 1e9)
+    # Replays run far faster than real time: written in this thread, a batch at a time (no drops).
+    # The recorder applies the naming rule (runtime.record.staging_directory): X.mcap is one file.
+    recorder = FlightRecorder(final, queue_size=1 << 22, background=False, clock_offset=inp.origin_ns / 1e9)
     recorder.open()
     # Provenance, in the shape of the daemon's notices (no from/to state).
     notice = {"from": None, "to": None, "subtask": None}

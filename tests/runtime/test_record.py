@@ -23,7 +23,6 @@ from vcrl.runtime.record import (
     ODOM_TOPIC,
     RECORD_CLOSED,
     FlightRecorder,
-    WriteMode,
     read_record,
     recover,
 )
@@ -46,13 +45,13 @@ def _write_ticks(recorder: FlightRecorder, n: int, obs: np.ndarray) -> None:
                                    "detail": f"tick {i}"})
 
 
-@pytest.mark.parametrize(("mode", "n"), [(WriteMode.THREAD, 400), (WriteMode.CALLER, 3000), (WriteMode.PROCESS, 3000)])
-def test_roundtrip_every_tick_exactly(tmp_path: Path, mode: WriteMode, n: int) -> None:
-    """With the writer thread, in the caller's thread a batch at a time, and in a writer process (a
-    replay's): 3,000 ticks are several batches and several chunks."""
+@pytest.mark.parametrize(("background", "n"), [(True, 400), (False, 3000)])
+def test_roundtrip_every_tick_exactly(tmp_path: Path, background: bool, n: int) -> None:
+    """With the writer thread, and written in the caller's thread a batch at a time (a replay's):
+    3,000 ticks are several batches and several chunks."""
     path = tmp_path / "flight"
     obs = np.zeros(8, dtype=np.float32)
-    with FlightRecorder(path, queue_size=1 << 20, mode=mode) as recorder:
+    with FlightRecorder(path, queue_size=1 << 20, background=background) as recorder:
         _write_ticks(recorder, n, obs)
     summary = recorder.close()  # idempotent: the same summary again
     assert summary.dropped == 0 and summary.error is None
@@ -86,7 +85,7 @@ def test_a_failed_batch_stops_the_record_and_counts_what_it_did_not_write(tmp_pa
         def __str__(self) -> str:
             raise RuntimeError("no text")
 
-    recorder = FlightRecorder(tmp_path / "flight", mode=WriteMode.CALLER).open()
+    recorder = FlightRecorder(tmp_path / "flight", background=False).open()
     for i in range(10):
         recorder.command(T0 + i / 80.0, 0.5, 0.0)
     recorder.diagnostics(T0 + 0.2, {"tick": 10, "value": Unprintable()})
@@ -95,6 +94,21 @@ def test_a_failed_batch_stops_the_record_and_counts_what_it_did_not_write(tmp_pa
     assert summary.error is not None and "no text" in summary.error
     assert sum(summary.written.values()) + summary.dropped == 12  # every message offered is accounted for
     assert summary.path == tmp_path / "flight"  # left in place for recover()
+
+
+def test_what_is_offered_after_a_write_error_is_counted_as_dropped(tmp_path: Path) -> None:
+    class Unprintable:
+        def __str__(self) -> str:
+            raise RuntimeError("no text")
+
+    recorder = FlightRecorder(tmp_path / "flight", background=False).open()
+    for i in range(3000):  # the first batch (4,096 messages) holds the bad value and fails mid-flight
+        recorder.command(T0 + i / 80.0, 0.5, 0.0)
+        recorder.diagnostics(T0 + i / 80.0, {"tick": i, "value": Unprintable() if i == 5 else None})
+    assert recorder.error is not None and "no text" in recorder.error
+    summary = recorder.close()
+    assert sum(summary.written.values()) + summary.dropped == 6000
+    assert summary.dropped >= 6000 - 4096
 
 
 def test_a_record_named_x_mcap_is_one_mcap_file(tmp_path: Path) -> None:

@@ -21,10 +21,9 @@ from vcrl.runtime.record import (
     TOPICS,
     TWIST_TYPE,
     FlightRecorder,
-    WriteMode,
+    _encode,
     _typestore,
 )
-from vcrl.runtime.recordwriter import encode
 
 STORE = _typestore()
 T = STORE.types
@@ -56,7 +55,7 @@ def _odometry_quaternion(stamp: int, x: float, y: float, qz: float, qw: float, v
 
 def _data(channel: int, stamp: int, payload: object) -> bytes:
     """The CDR of a queued message: its whole MCAP record, checked and stripped of the record header."""
-    record = encode(channel, stamp, payload)
+    record = _encode(channel, stamp, payload)
     opcode, length, cid, sequence, log_time, publish_time = MESSAGE_HEADER.unpack_from(record)
     assert (opcode, length, cid, sequence, log_time, publish_time) == (0x05, len(record) - 9, channel, 0, stamp, stamp)
     return record[MESSAGE_HEADER.size:]
@@ -81,14 +80,14 @@ def test_string_bytes_equal_the_type_store() -> None:
     assert '"detail":"h\\u00e9llo \\u2713"' in text and '"stamp":42' in text
 
 
-@pytest.mark.parametrize("mode", list(WriteMode))
-def test_a_recorders_bag_is_the_one_rosbags_writes(tmp_path: Path, mode: WriteMode) -> None:
+@pytest.mark.parametrize("background", [True, False])
+def test_a_recorders_bag_is_the_one_rosbags_writes(tmp_path: Path, background: bool) -> None:
     """Each message the recorder wrote, written again one by one with rosbags' own Writer from the
     type store's serialization, gives the same MCAP bytes and the same metadata.yaml: several chunks
-    (past 1 MiB each), out-of-order stamps, events among the ticks, in each write mode."""
+    (past 1 MiB each), out-of-order stamps, events among the ticks, with and without the writer thread."""
     from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
-    recorder = FlightRecorder(tmp_path / "ours" / "bag", queue_size=1 << 20, mode=mode)
+    recorder = FlightRecorder(tmp_path / "ours" / "bag", queue_size=1 << 20, background=background)
     (tmp_path / "ours").mkdir()
     obs = np.zeros(8, dtype=np.float32)
     with recorder:
