@@ -7,10 +7,12 @@ Linux the kernel kills them should the harness itself die.
 
 from __future__ import annotations
 
+import array
 import contextlib
 import json
 import os
 import queue
+import select
 import signal
 import socket
 import subprocess
@@ -19,7 +21,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 from vcrl.sil.errors import SilError
 
@@ -27,6 +29,10 @@ VEHICLE_READY_TIMEOUT = 30.0
 """Seconds for the vehicle's ready line (imports and the world take 1-3 s on a loaded machine)."""
 STOP_GRACE = 5.0
 """Seconds between SIGTERM and SIGKILL when stopping a child."""
+SERVER_READY_TIMEOUT = 60.0
+"""Seconds for a fork server's preload (the imports of a child, once)."""
+SPAWN_TIMEOUT = 10.0
+"""Seconds for a fork server to answer a request with the child's PID."""
 
 Json = dict[str, Any]
 
@@ -68,13 +74,190 @@ def _die_with_supervisor() -> Callable[[], None] | None:
     return die_with_supervisor
 
 
+class ForkedProcess:
+    """A child of a fork server, followed like a `subprocess.Popen`: `poll`, `wait`, `returncode`, `stdout`.
+
+    The server keeps it unreaped until `release()`, so its PID (and process group) stays
+    this child's for as long as the harness may signal it.
+    """
+
+    def __init__(self, pid: int, conn: socket.socket, stdout: IO[str]) -> None:
+        self.pid = pid
+        self.stdout: IO[str] | None = stdout
+        self.returncode: int | None = None
+        self._conn = conn
+        self._lock = threading.Lock()
+
+    def _take(self, timeout: float | None) -> None:
+        with self._lock:
+            if self.returncode is not None or self._conn.fileno() < 0:
+                return
+            ready, _, _ = select.select([self._conn], [], [], timeout)
+            if not ready:
+                return
+            try:
+                data = self._conn.recv(MAX_REPLY)
+            except OSError:
+                data = b""
+            # No answer but the end of the connection: the server died, and the kernel killed its children.
+            self.returncode = int(json.loads(data)["exit"]) if data else -signal.SIGKILL
+
+    def poll(self) -> int | None:
+        self._take(0.0)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.returncode is None:
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0.0:
+                raise subprocess.TimeoutExpired(str(self.pid), timeout or 0.0)
+            self._take(remaining)
+        return self.returncode
+
+    def release(self) -> None:
+        """Done with the child: the server reaps it (after SIGKILL to its group if it still runs)."""
+        with self._lock:
+            self._conn.close()
+
+
+MAX_REPLY = 4096
+
+
+class ForkServer:
+    """A `vcrl.sil.forkserver` process: a kind of child's imports done once, a child forked per `spawn`.
+
+    `__init__` configures; `setup()` starts the server and waits for its preload; `close()`
+    stops it and whatever children it still has. The server gets SIGKILL from the kernel when
+    the thread that called `setup()` dies, and its children when it dies.
+    """
+
+    def __init__(self, kind: Literal["vehicle", "daemon"], python: str = sys.executable) -> None:
+        self.kind = kind
+        self.python = python
+        self.info: Json = {}
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._control: socket.socket | None = None
+        self._lock = threading.Lock()
+
+    def setup(self) -> None:
+        self.launch()
+        self.await_ready()
+
+    def launch(self) -> None:
+        """Start the server (`await_ready` waits for its preload: servers can load side by side)."""
+        mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        # One thread in the server: numpy's BLAS pool would be a second (the children inherit this).
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+        command = [self.python, "-m", "vcrl.sil.forkserver", self.kind, str(theirs.fileno())]
+        try:
+            self._proc = subprocess.Popen(
+                command, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=_die_with_supervisor(),
+            )
+        except OSError as exc:
+            mine.close()
+            msg = f"{self.kind} fork server: cannot start {self.python}: {exc.strerror or exc}"
+            raise HarnessFault(msg) from exc
+        finally:
+            theirs.close()
+        self._control = mine
+
+    def await_ready(self) -> None:
+        assert self._control is not None, "launch() first"
+        ready, _, _ = select.select([self._control], [], [], SERVER_READY_TIMEOUT)
+        reply = json.loads(self._control.recv(MAX_REPLY) or b"{}") if ready else {}
+        if not reply.get("ready"):
+            self.close()
+            why = reply.get("error") or f"no ready message within {SERVER_READY_TIMEOUT:g} s"
+            msg = f"{self.kind} fork server: {why}"
+            raise HarnessFault(msg)
+        self.info = reply
+
+    def accepts(self, command: Sequence[str]) -> bool:
+        """Whether the server can run `command`: `python -m vcrl.core.cli ...` with the server's python."""
+        return self._control is not None and list(command[:3]) == [self.python, "-m", "vcrl.core.cli"]
+
+    def spawn(self, command: Sequence[str], stderr: int) -> ForkedProcess:
+        """A child running `command` (see `accepts`), its stdout a pipe to the harness, its stderr `stderr`."""
+        mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        read_end, write_end = os.pipe()
+        request = json.dumps({"args": list(command[3:]), "cwd": os.getcwd()}).encode()
+        fds = array.array("i", [theirs.fileno(), write_end, stderr])
+        try:
+            with self._lock:
+                if self._control is None:
+                    msg = f"{self.kind} fork server: closed"
+                    raise HarnessFault(msg)
+                self._control.sendmsg([request], [(socket.SOL_SOCKET, socket.SCM_RIGHTS, fds.tobytes())])
+            ready, _, _ = select.select([mine], [], [], SPAWN_TIMEOUT)
+            reply = json.loads(mine.recv(MAX_REPLY) or b"{}") if ready else {}
+        except OSError as exc:
+            reply = {"error": exc.strerror or str(exc)}
+        finally:
+            theirs.close()
+            os.close(write_end)
+        if "pid" not in reply:
+            mine.close()
+            os.close(read_end)
+            why = reply.get("error") or "no answer (the server died?)"
+            msg = f"{self.kind} fork server: cannot start {' '.join(command[3:5])}: {why}"
+            raise HarnessFault(msg)
+        return ForkedProcess(int(reply["pid"]), mine, open(read_end, encoding="utf-8", errors="replace"))
+
+    def close(self) -> None:
+        """Stop the server: it SIGKILLs and reaps the children it still has, then exits."""
+        with self._lock:
+            if self._control is not None:
+                self._control.close()
+                self._control = None
+        if self._proc is not None:
+            try:
+                self._proc.wait(STOP_GRACE)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+            self._proc = None
+
+
+class ForkServers:
+    """The vehicle's and the daemon's fork servers of one harness job (`with` closes both)."""
+
+    def __init__(self, python: str = sys.executable) -> None:
+        self.vehicle = ForkServer("vehicle", python)
+        self.daemon = ForkServer("daemon", python)
+
+    def setup(self) -> None:
+        try:
+            for server in (self.vehicle, self.daemon):
+                server.launch()
+            for server in (self.vehicle, self.daemon):
+                server.await_ready()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        for server in (self.vehicle, self.daemon):
+            server.close()
+
+    def __enter__(self) -> ForkServers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 class Child:
     """A child process in its own session, its stdout read line by line by a thread.
 
-    JSON lines land in `records` (and a queue); every line is copied to `stdout_log`.
+    JSON lines land in `records` (and a queue); every line is copied to `stdout_log`. Started
+    by `server` (forked from a process that has its imports done) when it `accepts` the
+    command, else by fork and exec.
     """
 
-    def __init__(self, name: str, command: Sequence[str], stdout_log: Path, stderr_log: Path) -> None:
+    def __init__(self, name: str, command: Sequence[str], stdout_log: Path, stderr_log: Path,
+                 server: ForkServer | None = None) -> None:
         self.name = name
         self.command = list(command)
         self.records: list[Json] = []
@@ -84,14 +267,20 @@ class Child:
         self._log = stdout_log.open("w", encoding="utf-8")
         self._stderr: IO[str] = stderr_log.open("w", encoding="utf-8")
         self.stderr_log = stderr_log
+        self.proc: subprocess.Popen[str] | ForkedProcess
         try:
-            self.proc = subprocess.Popen(
-                self.command, stdout=subprocess.PIPE, stderr=self._stderr, stdin=subprocess.DEVNULL, text=True,
-                start_new_session=True, preexec_fn=_die_with_supervisor(),
-            )
-        except OSError as exc:
+            if server is not None and server.accepts(self.command):
+                self.proc = server.spawn(self.command, self._stderr.fileno())
+            else:
+                self.proc = subprocess.Popen(
+                    self.command, stdout=subprocess.PIPE, stderr=self._stderr, stdin=subprocess.DEVNULL, text=True,
+                    start_new_session=True, preexec_fn=_die_with_supervisor(),
+                )
+        except (OSError, HarnessFault) as exc:
             self._log.close()
             self._stderr.close()
+            if isinstance(exc, HarnessFault):
+                raise
             msg = f"{name}: cannot start {self.command[0]}: {exc.strerror or exc}"
             raise HarnessFault(msg) from exc
         self.pid = self.proc.pid
@@ -151,6 +340,8 @@ class Child:
         self._reader.join(timeout=2.0)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
+        if isinstance(self.proc, ForkedProcess):
+            self.proc.release()
         self._log.close()
         self._stderr.close()
 

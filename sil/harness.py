@@ -40,7 +40,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from vcrl.sil.children import STOP_GRACE, Child, HarnessFault, VehicleControl, wait_ready
+from vcrl.sil.children import STOP_GRACE, Child, ForkServers, HarnessFault, VehicleControl, wait_ready
 from vcrl.sil.errors import SilError
 from vcrl.sil.faultplan import FaultPlan, MatrixCase
 from vcrl.sil.forensics import (
@@ -123,6 +123,8 @@ class HarnessContext:
     path_duration: float
     expected_mode: str
     control_hz: float
+    servers: ForkServers | None = None
+    """The job's fork servers (`run_harness` starts them), None: children started by exec."""
 
 
 def load_context(config: HarnessConfig) -> HarnessContext:
@@ -292,15 +294,16 @@ def run_once(ctx: HarnessContext, index: int, faults: Sequence[FaultPlan] = (), 
     daemon: Child | None = None
     injections: list[_Injection] = []
     try:
+        servers = ctx.servers
         vehicle = Child("sil-vehicle", _vehicle_command(ctx, start, seed, Path(paths["truth_log"])),
-                        Path(paths["vehicle_log"]), Path(paths["vehicle_stderr"]))
+                        Path(paths["vehicle_log"]), Path(paths["vehicle_stderr"]), servers.vehicle if servers else None)
         started(vehicle)
         ready = wait_ready(vehicle)
         control = VehicleControl(str(ready["control"]))
         if config.lockstep:
             injections = _schedule_lockstep(control, faults, ctx)
         daemon = Child("vcrl run", _daemon_command(config, int(ready["mavlink_port"]), stem, on_stale),
-                       Path(paths["daemon_log"]), Path(paths["daemon_stderr"]))
+                       Path(paths["daemon_log"]), Path(paths["daemon_stderr"]), servers.daemon if servers else None)
         started(daemon)
         progress(f"run {index}: vehicle pid {vehicle.pid} at {ready['mavlink']}, daemon pid {daemon.pid}, "
                  f"start ({start[0]:.2f}, {start[1]:.2f}, {start[2]:.2f})")
@@ -562,9 +565,30 @@ def run_harness(config: HarnessConfig, *, matrix: Iterable[MatrixCase] = (),
     Runs are numbered from `first` (seed `config.seed + index - 1`), so that a job run in
     batches (`sil.certify`) draws each seed once; `finished(run)` hears of each run as it ends.
     With an `executor` (`vcrl.core.executor`, e.g. Ray) each run is one of its jobs (`run_job`),
-    its children started in the worker; otherwise `config.jobs` threads here supervise them.
+    its children started in the worker; otherwise `config.jobs` threads here supervise them, the
+    children forked from the job's fork servers (`config.fork_server`).
     """
     ctx = load_context(config)
+    servers = None
+    if executor is None and config.fork_server:
+        servers = ForkServers(config.python)
+        try:
+            servers.setup()
+        except HarnessFault as exc:  # the children then start by exec, and say themselves what is wrong
+            progress(f"{exc}: children started by exec")
+            servers = None
+        else:
+            ctx = replace(ctx, servers=servers)
+    try:
+        return _run_jobs(ctx, config, matrix, progress, started, finished, first, executor)
+    finally:
+        if servers is not None:
+            servers.close()
+
+
+def _run_jobs(ctx: HarnessContext, config: HarnessConfig, matrix: Iterable[MatrixCase],
+              progress: Callable[[str], None], started: Callable[[Child], None],
+              finished: Callable[[RunResult], None], first: int, executor: Executor | None) -> HarnessReport:
     report = HarnessReport(config, [], bundle_info=bundle_info(ctx))
     last = first + config.runs - 1
     jobs = [RunJob(None, index, config.faults, None) for index in range(first, last + 1)]

@@ -51,6 +51,9 @@ class HarnessConfig:
     """Runs at once (each its own vehicle and daemon); on Ray, the cap on runs in flight."""
     executor: str = "local"
     """`local`: runs supervised by threads of this process; `ray`: each run one Ray task (`vcrl.core.executor_ray`)."""
+    fork_server: bool = True
+    """Start the children from fork servers that did their imports once (`sil.forkserver`); False: each by
+    fork and exec of a fresh interpreter. Runs on an executor (Ray) always start theirs by exec."""
     physics_hz: float = 240.0
     """The vehicle's physics step rate (`vcrl sil-vehicle --physics-hz`); 240 Hz is pybullet's own
     default and the rate the SIL's fidelity figures are measured at (docs/sil-vehicle.md)."""

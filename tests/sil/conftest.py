@@ -403,7 +403,7 @@ training: {initial_steps: 1000, steps_per_round: 1000, max_steps: 4000, estimati
 """
 SIL_CLI_TIMEOUT = 240.0
 """Seconds a `vcrl sil` subprocess may take before the fixture interrupts it."""
-_CHILD_MARKERS = ("sil-vehicle", "vcrl.core.cli run")
+_CHILD_MARKERS = ("sil-vehicle", "vcrl.core.cli run", "vcrl.sil.forkserver")
 
 
 @pytest.fixture(scope="session")
