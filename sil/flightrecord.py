@@ -67,7 +67,9 @@ def _metadata_counts(path: Path) -> dict[str, int] | None:
     import yaml
 
     try:
-        tree = yaml.safe_load((path / "metadata.yaml").read_text(encoding="utf-8"))
+        # libyaml's safe loader when PyYAML was built with it (the same tree, a tenth of the time).
+        loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+        tree = yaml.load((path / "metadata.yaml").read_text(encoding="utf-8"), Loader=loader)
         topics = tree["rosbag2_bagfile_information"]["topics_with_message_count"]
         return {str(t["topic_metadata"]["name"]): int(t["message_count"]) for t in topics}
     except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError):
