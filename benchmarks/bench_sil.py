@@ -8,7 +8,8 @@ personality) and the unmodified daemon as separate processes over UDP on 127.0.0
 the start pose uniform over c0's entry region.
 
 Figures: lockstep throughput (simulated seconds per wall second, in all and per core) of one run
-at a time and of two at once (`--jobs 2`), beside a real-time run in the same benchmark (goal >= 10x
+at a time and of two at once (`--jobs 2`), the children forked from the harness's fork servers, beside
+the same batches with every child started by exec (`start_up_paths`), and beside a real-time run in the same benchmark (goal >= 10x
 real time per core, and 200 missions in <= 10 min: quick runs 1 + 4 lockstep runs and extrapolates
 the 200, full runs 4 + 200 and measures them), each batch with the CPU seconds per mission of its
 child processes (the vehicle's own count beside the rest: daemon, startups) and the load average
@@ -151,6 +152,24 @@ def _throughput(report: Any, cost: Batch, jobs: int) -> dict[str, Any]:
             "system_faults": len(report.system_faults())}
 
 
+def _start_up_paths(pairs: dict[str, tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any]:
+    """Each batch with its children forked from the fork servers beside the same batch with every child
+    started by exec (4 runs for two at once also in the full benchmark): throughput and CPU per mission."""
+    keys = ("runs", "sim_per_wall_per_core", "wall_per_mission_s", "cpu_per_mission_s", "harness_cpu_per_mission_s",
+            "load_average", "system_faults")
+    out: dict[str, Any] = {}
+    for name, (fork, exec_) in pairs.items():
+        fork_rate, exec_rate = fork["sim_per_wall_per_core"], exec_["sim_per_wall_per_core"]
+        fork_cpu, exec_cpu = fork["cpu_per_mission_s"], exec_["cpu_per_mission_s"]
+        out[name] = {
+            "fork_server": {k: fork[k] for k in keys},
+            "exec": {k: exec_[k] for k in keys},
+            "throughput_ratio_fork_to_exec": fork_rate / exec_rate if fork_rate and exec_rate else None,
+            "cpu_per_mission_saved_s": exec_cpu - fork_cpu if fork_cpu is not None and exec_cpu is not None else None,
+        }
+    return out
+
+
 def _readback(report: Any, rounds: int = 3) -> dict[str, Any] | None:
     """The harness's read-back of a batch's records (the record and its trace, as `sil.harness`
     assesses a run): the two rosbags readers it used before (`runtime.record.read_record`, then
@@ -195,6 +214,11 @@ def run(quick: bool) -> dict[str, Any]:
         # time (the wall clock, as on the robot) in the same benchmark run, on the same machine state.
         single, single_cost = _batch(bundle, scratch, "lockstep-1", runs=1 if quick else 4, jobs=1)
         report, batch_cost = _batch(bundle, scratch, "lockstep-2", runs=4 if quick else 200, jobs=2)
+        # The start-up paths side by side: the same batches with every child a fresh interpreter (fork
+        # and exec, as before the fork servers), in this benchmark run, so on the same machine state.
+        exec1, exec1_cost = _batch(bundle, scratch, "lockstep-1-exec", runs=1 if quick else 4, jobs=1,
+                                   fork_server=False)
+        exec2, exec2_cost = _batch(bundle, scratch, "lockstep-2-exec", runs=4, jobs=2, fork_server=False)
         readback = _readback(report)
         realtime, realtime_cost = _batch(bundle, scratch, "realtime", runs=1, lockstep=False)
 
@@ -211,6 +235,8 @@ def run(quick: bool) -> dict[str, Any]:
     throughput: dict[str, Any] = {
         "lockstep_jobs1": jobs1,
         "lockstep_jobs2": jobs2,
+        "start_up_paths": _start_up_paths({"jobs1": (jobs1, _throughput(exec1, exec1_cost, 1)),
+                                           "jobs2": (jobs2, _throughput(exec2, exec2_cost, 2))}),
         "realtime": _throughput(realtime, realtime_cost, 1),
         "goal_per_core": GOAL_SPEEDUP,
         "goal_200_missions_wall_s": GOAL_200_WALL,
