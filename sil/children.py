@@ -206,12 +206,15 @@ class ForkServer:
         return ForkedProcess(int(reply["pid"]), mine, open(read_end, encoding="utf-8", errors="replace"))
 
     def close(self) -> None:
-        """Stop the server: it SIGKILLs and reaps the children it still has, then exits."""
+        """Stop the server: it SIGKILLs and reaps the children it still has, then exits (one still
+        importing, never ready, has none: it is killed)."""
         with self._lock:
             if self._control is not None:
                 self._control.close()
                 self._control = None
         if self._proc is not None:
+            if not self.info:
+                self._proc.kill()
             try:
                 self._proc.wait(STOP_GRACE)
             except subprocess.TimeoutExpired:
@@ -228,9 +231,20 @@ class ForkServers:
         self.daemon = ForkServer("daemon", python)
 
     def setup(self) -> None:
+        self.launch()
+        self.await_ready()
+
+    def launch(self) -> None:
+        """Start both (they preload side by side, and beside whatever the caller does until `await_ready`)."""
         try:
             for server in (self.vehicle, self.daemon):
                 server.launch()
+        except BaseException:
+            self.close()
+            raise
+
+    def await_ready(self) -> None:
+        try:
             for server in (self.vehicle, self.daemon):
                 server.await_ready()
         except BaseException:

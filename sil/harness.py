@@ -568,18 +568,23 @@ def run_harness(config: HarnessConfig, *, matrix: Iterable[MatrixCase] = (),
     its children started in the worker; otherwise `config.jobs` threads here supervise them, the
     children forked from the job's fork servers (`config.fork_server`).
     """
-    ctx = load_context(config)
-    servers = None
-    if executor is None and config.fork_server:
-        servers = ForkServers(config.python)
-        try:
-            servers.setup()
-        except HarnessFault as exc:  # the children then start by exec, and say themselves what is wrong
-            progress(f"{exc}: children started by exec")
-            servers = None
-        else:
-            ctx = replace(ctx, servers=servers)
+    servers = ForkServers(config.python) if executor is None and config.fork_server else None
     try:
+        if servers is not None:
+            try:
+                servers.launch()  # they import while this process loads the bundle
+            except HarnessFault as exc:
+                progress(f"{exc}: children started by exec")
+                servers = None
+        ctx = load_context(config)
+        if servers is not None:
+            try:
+                servers.await_ready()
+            except HarnessFault as exc:  # the children then start by exec, and say themselves what is wrong
+                progress(f"{exc}: children started by exec")
+                servers = None
+            else:
+                ctx = replace(ctx, servers=servers)
         return _run_jobs(ctx, config, matrix, progress, started, finished, first, executor)
     finally:
         if servers is not None:
