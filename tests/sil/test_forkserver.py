@@ -172,3 +172,12 @@ def test_one_seed_gives_the_same_commands_from_the_fork_server_and_from_exec(sho
     assert len(streams[0]) > 100
     assert streams[0] == streams[1], "the same seed, the same /cmd_vel stream, byte for byte"
     assert vehicles[0] == vehicles[1]
+
+
+def test_a_server_that_cannot_start_is_one_clear_fault(tmp_path: Path) -> None:
+    from vcrl.sil.children import HarnessFault
+
+    server = ForkServer("vehicle", str(tmp_path / "no-python"))
+    with pytest.raises(HarnessFault, match=r"vehicle fork server: cannot start .*no-python"):
+        server.setup()
+    assert not server.accepts([str(tmp_path / "no-python"), "-m", "vcrl.core.cli", "sil-vehicle"])
