@@ -49,7 +49,8 @@ PRELOAD: dict[str, tuple[str, ...]] = {
     "vehicle": (
         "vcrl.core.cli", "vcrl.core.mission", "vcrl.core.frames", "vcrl.sil.vehicle_cli", "vcrl.sil.vehicle",
         "vcrl.sil.world", "vcrl.sil.autopilot", "vcrl.sil.estimator", "vcrl.sil.faults", "vcrl.sil.netem",
-        "vcrl.sil.truth", "pybullet", "pybullet_data", "pybullet_utils.bullet_client",
+        "vcrl.sil.truth", "pybullet", "pybullet_data", "pybullet_utils.bullet_client", "yaml",
+        "email.parser",
     ),
     # Not onnxruntime, nor the runtime modules that import it (policy, bundle, daemon): see above.
     "daemon": (
@@ -57,7 +58,8 @@ PRELOAD: dict[str, tuple[str, ...]] = {
         "vcrl.core.policy_metadata", "vcrl.core.certificate", "vcrl.core.observation", "vcrl.runtime.link",
         "vcrl.runtime.audit", "vcrl.runtime.guardian", "vcrl.runtime.safety", "vcrl.runtime.mission",
         "vcrl.runtime.loop", "vcrl.runtime.notify", "vcrl.runtime.record", "vcrl.runtime.mcapio",
-        "rosbags.rosbag2", "rosbags.typesys", "rosbags.typesys.stores.ros2_jazzy",
+        "rosbags.rosbag2", "rosbags.typesys", "rosbags.typesys.stores.ros2_jazzy", "numpy.ma", "encodings.idna",
+        "email.parser", "queue",
     ),
 }  # fmt: skip
 """What each kind of child imports, imported once by its server."""
