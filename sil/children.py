@@ -132,13 +132,18 @@ class ForkServer:
     the thread that called `setup()` dies, and its children when it dies.
     """
 
-    def __init__(self, kind: Literal["vehicle", "daemon"], python: str = sys.executable) -> None:
+    def __init__(self, kind: Literal["vehicle", "daemon"], python: str = sys.executable,
+                 on_failure: Callable[[str], None] = lambda text: None) -> None:
         self.kind = kind
         self.python = python
         self.info: Json = {}
+        """The server's ready message (pid, modules, threads) once it came."""
+        self.failure: str | None = None
+        self._on_failure = on_failure
         self._proc: subprocess.Popen[bytes] | None = None
         self._control: socket.socket | None = None
         self._lock = threading.Lock()
+        self._ready_lock = threading.Lock()
 
     def setup(self) -> None:
         self.launch()
@@ -164,19 +169,39 @@ class ForkServer:
         self._control = mine
 
     def await_ready(self) -> None:
-        assert self._control is not None, "launch() first"
-        ready, _, _ = select.select([self._control], [], [], SERVER_READY_TIMEOUT)
-        reply = json.loads(self._control.recv(MAX_REPLY) or b"{}") if ready else {}
-        if not reply.get("ready"):
-            self.close()
-            why = reply.get("error") or f"no ready message within {SERVER_READY_TIMEOUT:g} s"
-            msg = f"{self.kind} fork server: {why}"
-            raise HarnessFault(msg)
-        self.info = reply
+        """Wait for the preload (once; a HarnessFault if the server failed or was closed before)."""
+        with self._ready_lock:
+            if self.info:
+                return
+            control = self._control
+            ready, _, _ = select.select([control], [], [], SERVER_READY_TIMEOUT) if control else ([], [], [])
+            data = control.recv(MAX_REPLY) if control and ready else None
+            reply = json.loads(data) if data else {}
+            if not reply.get("ready"):
+                self.close()
+                why = reply.get("error") or (
+                    "closed" if control is None else
+                    "exited before its ready message" if data == b"" else
+                    f"no ready message within {SERVER_READY_TIMEOUT:g} s")
+                msg = f"{self.kind} fork server: {why}"
+                raise HarnessFault(msg)
+            self.info = reply
 
     def accepts(self, command: Sequence[str]) -> bool:
-        """Whether the server can run `command`: `python -m vcrl.core.cli ...` with the server's python."""
-        return self._control is not None and list(command[:3]) == [self.python, "-m", "vcrl.core.cli"]
+        """Whether the server runs `command`: `python -m vcrl.core.cli ...` with the server's python, once
+        its preload is done (waited for here: a child starts as soon as its own server is ready). A server
+        that failed is reported to `on_failure` once and accepts nothing."""
+        if self.failure is not None or list(command[:3]) != [self.python, "-m", "vcrl.core.cli"]:
+            return False
+        try:
+            self.await_ready()
+        except HarnessFault as exc:
+            with self._lock:
+                first, self.failure = self.failure is None, str(exc)
+            if first:
+                self._on_failure(self.failure)
+            return False
+        return True
 
     def spawn(self, command: Sequence[str], stderr: int) -> ForkedProcess:
         """A child running `command` (see `accepts`), its stdout a pipe to the harness, its stderr `stderr`."""
@@ -208,13 +233,13 @@ class ForkServer:
     def close(self) -> None:
         """Stop the server: it SIGKILLs and reaps the children it still has, then exits (one still
         importing, never ready, has none: it is killed)."""
+        if self._proc is not None and not self.info:
+            self._proc.kill()  # first: its end closes, so a thread waiting for its ready message wakes
         with self._lock:
             if self._control is not None:
                 self._control.close()
                 self._control = None
         if self._proc is not None:
-            if not self.info:
-                self._proc.kill()
             try:
                 self._proc.wait(STOP_GRACE)
             except subprocess.TimeoutExpired:
@@ -226,9 +251,9 @@ class ForkServer:
 class ForkServers:
     """The vehicle's and the daemon's fork servers of one harness job (`with` closes both)."""
 
-    def __init__(self, python: str = sys.executable) -> None:
-        self.vehicle = ForkServer("vehicle", python)
-        self.daemon = ForkServer("daemon", python)
+    def __init__(self, python: str = sys.executable, on_failure: Callable[[str], None] = lambda text: None) -> None:
+        self.vehicle = ForkServer("vehicle", python, on_failure)
+        self.daemon = ForkServer("daemon", python, on_failure)
 
     def setup(self) -> None:
         self.launch()

@@ -568,23 +568,20 @@ def run_harness(config: HarnessConfig, *, matrix: Iterable[MatrixCase] = (),
     its children started in the worker; otherwise `config.jobs` threads here supervise them, the
     children forked from the job's fork servers (`config.fork_server`).
     """
-    servers = ForkServers(config.python) if executor is None and config.fork_server else None
+    servers = None
+    if executor is None and config.fork_server:
+        # A server that fails leaves its children to exec, and they say themselves what is wrong.
+        servers = ForkServers(config.python, on_failure=lambda text: progress(f"{text}: children started by exec"))
     try:
         if servers is not None:
             try:
-                servers.launch()  # they import while this process loads the bundle
+                servers.launch()  # they import while this process loads the bundle and the vehicle starts
             except HarnessFault as exc:
                 progress(f"{exc}: children started by exec")
                 servers = None
         ctx = load_context(config)
         if servers is not None:
-            try:
-                servers.await_ready()
-            except HarnessFault as exc:  # the children then start by exec, and say themselves what is wrong
-                progress(f"{exc}: children started by exec")
-                servers = None
-            else:
-                ctx = replace(ctx, servers=servers)
+            ctx = replace(ctx, servers=servers)
         return _run_jobs(ctx, config, matrix, progress, started, finished, first, executor)
     finally:
         if servers is not None:

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from tests.sil.conftest import MISSION, ROOT
-from vcrl.sil.children import Child, ForkServer, ForkServers
+from vcrl.sil.children import Child, ForkedProcess, ForkServer, ForkServers
 
 
 def alive(pid: int) -> bool:
@@ -101,9 +101,9 @@ def test_a_forked_vehicle_is_in_its_own_session_and_dies_by_the_signal_it_gets(s
     finally:
         killed.close()
     deadline = time.monotonic() + 10
-    while alive(killed.pid) and time.monotonic() < deadline:
+    while Path(f"/proc/{killed.pid}").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not alive(killed.pid) and not Path(f"/proc/{killed.pid}").exists(), "released: reaped by the server"
+    assert not Path(f"/proc/{killed.pid}").exists(), "released: reaped by the server, no zombie left"
 
 
 @pytest.mark.timeout(120)
@@ -181,3 +181,20 @@ def test_a_server_that_cannot_start_is_one_clear_fault(tmp_path: Path) -> None:
     with pytest.raises(HarnessFault, match=r"vehicle fork server: cannot start .*no-python"):
         server.setup()
     assert not server.accepts([str(tmp_path / "no-python"), "-m", "vcrl.core.cli", "sil-vehicle"])
+
+
+@pytest.mark.timeout(120)
+def test_children_start_by_exec_when_their_server_fails(tmp_path: Path) -> None:
+    python = tmp_path / "python"  # an interpreter whose fork server dies before its ready message
+    python.write_text(f'#!/bin/sh\n[ "$2" = vcrl.sil.forkserver ] && exit 1\nexec {sys.executable} "$@"\n')
+    python.chmod(0o755)
+    failures: list[str] = []
+    with ForkServers(str(python), on_failure=failures.append) as pair:
+        pair.launch()
+        child = Child("test", [str(python), "-m", "vcrl.core.cli", "--version"], tmp_path / "out", tmp_path / "err",
+                      pair.daemon)
+        assert child.wait(30) == 0
+        child.close()
+        assert not isinstance(child.proc, ForkedProcess) and (tmp_path / "out").read_text().startswith("vcrl ")
+        assert not pair.daemon.accepts([str(python), "-m", "vcrl.core.cli", "run"])
+    assert failures == ["daemon fork server: exited before its ready message"], "reported once"
