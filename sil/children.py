@@ -10,6 +10,7 @@ from __future__ import annotations
 import array
 import contextlib
 import json
+import math
 import os
 import queue
 import select
@@ -33,6 +34,8 @@ SERVER_READY_TIMEOUT = 60.0
 """Seconds for a fork server's preload (the imports of a child, once)."""
 SPAWN_TIMEOUT = 10.0
 """Seconds for a fork server to answer a request with the child's PID."""
+MAX_REPLY = 4096
+"""Bytes of the largest message a fork server sends (one JSON object per datagram)."""
 
 Json = dict[str, Any]
 
@@ -109,10 +112,10 @@ class ForkedProcess:
     def wait(self, timeout: float | None = None) -> int:
         deadline = None if timeout is None else time.monotonic() + timeout
         while self.returncode is None:
-            remaining = None if deadline is None else deadline - time.monotonic()
-            if remaining is not None and remaining <= 0.0:
+            remaining = math.inf if deadline is None else deadline - time.monotonic()
+            if remaining <= 0.0:
                 raise subprocess.TimeoutExpired(str(self.pid), timeout or 0.0)
-            self._take(remaining)
+            self._take(min(remaining, 0.1))  # in slices: a poll() from another thread waits no longer
         return self.returncode
 
     def release(self) -> None:
@@ -121,15 +124,12 @@ class ForkedProcess:
             self._conn.close()
 
 
-MAX_REPLY = 4096
-
-
 class ForkServer:
     """A `vcrl.sil.forkserver` process: a kind of child's imports done once, a child forked per `spawn`.
 
     `__init__` configures; `setup()` starts the server and waits for its preload; `close()`
     stops it and whatever children it still has. The server gets SIGKILL from the kernel when
-    the thread that called `setup()` dies, and its children when it dies.
+    the thread that called `launch()` dies, and its children when it dies.
     """
 
     def __init__(self, kind: Literal["vehicle", "daemon"], python: str = sys.executable,
@@ -209,14 +209,15 @@ class ForkServer:
         read_end, write_end = os.pipe()
         request = json.dumps({"args": list(command[3:]), "cwd": os.getcwd()}).encode()
         fds = array.array("i", [theirs.fileno(), write_end, stderr])
+        reply: Json = {"error": "the server is closed"}
         try:
             with self._lock:
-                if self._control is None:
-                    msg = f"{self.kind} fork server: closed"
-                    raise HarnessFault(msg)
-                self._control.sendmsg([request], [(socket.SOL_SOCKET, socket.SCM_RIGHTS, fds.tobytes())])
-            ready, _, _ = select.select([mine], [], [], SPAWN_TIMEOUT)
-            reply = json.loads(mine.recv(MAX_REPLY) or b"{}") if ready else {}
+                if self._control is not None:
+                    self._control.sendmsg([request], [(socket.SOL_SOCKET, socket.SCM_RIGHTS, fds.tobytes())])
+                    reply = {}
+            if not reply:
+                ready, _, _ = select.select([mine], [], [], SPAWN_TIMEOUT)
+                reply = json.loads(mine.recv(MAX_REPLY) or b"{}") if ready else {}
         except OSError as exc:
             reply = {"error": exc.strerror or str(exc)}
         finally:
