@@ -152,9 +152,24 @@ def _throughput(report: Any, cost: Batch, jobs: int) -> dict[str, Any]:
             "system_faults": len(report.system_faults())}
 
 
+def _mean(first: dict[str, Any], second: dict[str, Any]) -> dict[str, Any]:
+    """Two batches' figures as one: runs and system faults added, the rates and costs averaged, the
+    load average's range."""
+    out = dict(first)
+    for key in ("runs", "system_faults"):
+        out[key] = first[key] + second[key]
+    for key in ("sim_per_wall_per_core", "wall_per_mission_s", "cpu_per_mission_s", "harness_cpu_per_mission_s"):
+        a, b = first[key], second[key]
+        out[key] = None if a is None or b is None else (a + b) / 2
+    loads = [*first["load_average"], *second["load_average"]]
+    out["load_average"] = [min(loads), max(loads)]
+    return out
+
+
 def _start_up_paths(pairs: dict[str, tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any]:
     """Each batch with its children forked from the fork servers beside the same batch with every child
-    started by exec (4 runs for two at once also in the full benchmark): throughput and CPU per mission."""
+    started by exec (4 runs for two at once also in the full benchmark; one run at a time: two batches
+    each way, in the order fork, exec, exec, fork, averaged): throughput and CPU per mission."""
     keys = ("runs", "sim_per_wall_per_core", "wall_per_mission_s", "cpu_per_mission_s", "harness_cpu_per_mission_s",
             "load_average", "system_faults")
     out: dict[str, Any] = {}
@@ -219,6 +234,11 @@ def run(quick: bool) -> dict[str, Any]:
         exec1, exec1_cost = _batch(bundle, scratch, "lockstep-1-exec", runs=1 if quick else 4, jobs=1,
                                    fork_server=False)
         exec2, exec2_cost = _batch(bundle, scratch, "lockstep-2-exec", runs=4, jobs=2, fork_server=False)
+        # One run at a time once more each way, in the other order (fork, exec, exec, fork), so that
+        # a drift of the machine's speed during the benchmark weighs on both paths alike.
+        exec1b, exec1b_cost = _batch(bundle, scratch, "lockstep-1-exec-b", runs=1 if quick else 4, jobs=1,
+                                     fork_server=False)
+        fork1b, fork1b_cost = _batch(bundle, scratch, "lockstep-1-b", runs=1 if quick else 4, jobs=1)
         readback = _readback(report)
         realtime, realtime_cost = _batch(bundle, scratch, "realtime", runs=1, lockstep=False)
 
@@ -235,8 +255,11 @@ def run(quick: bool) -> dict[str, Any]:
     throughput: dict[str, Any] = {
         "lockstep_jobs1": jobs1,
         "lockstep_jobs2": jobs2,
-        "start_up_paths": _start_up_paths({"jobs1": (jobs1, _throughput(exec1, exec1_cost, 1)),
-                                           "jobs2": (jobs2, _throughput(exec2, exec2_cost, 2))}),
+        "start_up_paths": _start_up_paths({
+            "jobs1": (_mean(jobs1, _throughput(fork1b, fork1b_cost, 1)),
+                      _mean(_throughput(exec1, exec1_cost, 1), _throughput(exec1b, exec1b_cost, 1))),
+            "jobs2": (jobs2, _throughput(exec2, exec2_cost, 2)),
+        }),
         "realtime": _throughput(realtime, realtime_cost, 1),
         "goal_per_core": GOAL_SPEEDUP,
         "goal_200_missions_wall_s": GOAL_200_WALL,
