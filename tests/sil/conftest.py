@@ -424,6 +424,23 @@ def short_bundles(short_mission: Path, tmp_path_factory: pytest.TempPathFactory)
     }
 
 
+def certified_half_bundle(root: Path) -> tuple[Path, Path]:
+    """The short mission asking only 0.5 (delta 0.5), and a fixture bundle for it whose certificate
+    states that threshold (80% confidence; the sequential looks fall at 4, 8, 16, 32 missions)."""
+    from tests.fixtures.bundles import edit_manifest, make_test_bundle
+    from vcrl.core.certificate import Certificate, Count
+
+    mission = root / "sil-short-half.yaml"
+    mission.write_text(SHORT_MISSION_YAML.replace("delta: 0.05", "delta: 0.5"), encoding="utf-8")
+    bundle = make_test_bundle(root / "certified", mission, ["s0"])
+    manifest = json.loads((bundle / "manifest.json").read_text(encoding="utf-8"))
+    cert = Certificate.derive(confidence=0.8, attempt=1, required=0.5,
+                              mission_sha256=manifest["mission"]["source_sha256"], eval_hz=10.0,
+                              missions=Count(20, 20, 7), per_subtask={"s0": Count(20, 20, 8)})
+    edit_manifest(bundle, lambda tree: tree.__setitem__("certificate", cert.to_json()))
+    return bundle, mission
+
+
 def kill_sil_children(pids: list[int]) -> None:
     """SIGKILL each PID that is still one of our vehicle or daemon processes."""
     for pid in pids:

@@ -20,7 +20,7 @@ from vcrl.runtime.mission import EndReason
 from vcrl.sil.certify import CertifyVerdict, certify
 from vcrl.sil.runs import RunOutcome, RunResult
 
-from .conftest import run_sil_cli
+from .conftest import certified_half_bundle, run_sil_cli
 
 SHA = "ab" * 32
 
@@ -113,19 +113,8 @@ def test_a_short_changing_source_is_an_error_not_a_verdict() -> None:
 
 @pytest.mark.timeout(300)
 def test_vcrl_sil_certify_confirms_a_certified_fixture_bundle(tmp_path: Path) -> None:
-    from tests.fixtures.bundles import edit_manifest, make_test_bundle
-
-    from .conftest import SHORT_MISSION_YAML
-
     # The short SIL mission asking only 0.5 (delta 0.5): a certificate must state the mission's threshold.
-    mission = tmp_path / "sil-short-half.yaml"
-    mission.write_text(SHORT_MISSION_YAML.replace("delta: 0.05", "delta: 0.5"), encoding="utf-8")
-    bundle = make_test_bundle(tmp_path / "certified", mission, ["s0"])
-    manifest = json.loads((bundle / "manifest.json").read_text(encoding="utf-8"))
-    cert = Certificate.derive(confidence=0.8, attempt=1, required=0.5,
-                              mission_sha256=manifest["mission"]["source_sha256"], eval_hz=10.0,
-                              missions=Count(20, 20, 7), per_subtask={"s0": Count(20, 20, 8)})
-    edit_manifest(bundle, lambda tree: tree.__setitem__("certificate", cert.to_json()))
+    bundle, mission = certified_half_bundle(tmp_path)
     out = tmp_path / "out"
     result = run_sil_cli(str(bundle), "--mission", str(mission), "--certify", "--jobs", "2",
                          "--out", str(out), "--json")
@@ -135,7 +124,8 @@ def test_vcrl_sil_certify_confirms_a_certified_fixture_bundle(tmp_path: Path) ->
     assert tree["schedule"] == [4, 8, 16, 32]
     assert (tree["verdict"], tree["successes"], tree["trials"]) == ("confirmed", 4, 4)
     assert tree["sil_lower_bound"] == pytest.approx(clopper_pearson_lower(4, 4, 0.9))
-    assert tree["lowfi_certificate"]["lower_bound"] == pytest.approx(cert.lower_bound)
+    shipped = json.loads((bundle / "manifest.json").read_text(encoding="utf-8"))["certificate"]
+    assert tree["lowfi_certificate"]["lower_bound"] == pytest.approx(shipped["lower_bound"])
     out = out / "run-1"  # each invocation writes a new numbered directory
     outcomes = json.loads((out / "outcomes.json").read_text(encoding="utf-8"))
     assert outcomes["subtasks"]["s0"] == {"successes": 4, "trials": 4, "failures": {}}

@@ -20,7 +20,7 @@ from typing import Any
 
 import pytest
 
-from tests.sil.conftest import ROOT, run_sil_cli
+from tests.sil.conftest import ROOT, certified_half_bundle, run_sil_cli
 
 SEED = "11"
 
@@ -167,28 +167,11 @@ def test_a_ray_worker_killed_under_a_run_is_recorded_and_the_run_retried(
     assert not (record_dir / "lost" / "run-002-1").exists(), "only the killed run was set aside"
 
 
-def _certified_bundle(root: Path) -> tuple[Path, Path]:
-    """The short fixture bundle certified at 0.5 with 80% confidence: its looks are at 4, 8, 16, 32 missions."""
-    from tests.fixtures.bundles import edit_manifest, make_test_bundle
-    from tests.sil.conftest import SHORT_MISSION_YAML
-    from vcrl.core.certificate import Certificate, Count
-
-    mission = root / "sil-short-half.yaml"
-    mission.write_text(SHORT_MISSION_YAML.replace("delta: 0.05", "delta: 0.5"), encoding="utf-8")
-    bundle = make_test_bundle(root / "certified", mission, ["s0"])
-    manifest = json.loads((bundle / "manifest.json").read_text(encoding="utf-8"))
-    cert = Certificate.derive(confidence=0.8, attempt=1, required=0.5,
-                              mission_sha256=manifest["mission"]["source_sha256"], eval_hz=10.0,
-                              missions=Count(20, 20, 7), per_subtask={"s0": Count(20, 20, 8)})
-    edit_manifest(bundle, lambda tree: tree.__setitem__("certificate", cert.to_json()))
-    return bundle, mission
-
-
 # Two certifications of four missions each.
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_certify_on_ray_draws_the_local_missions_and_verdict(ray_cluster: str, tmp_path: Path) -> None:
-    bundle, mission = _certified_bundle(tmp_path)
+    bundle, mission = certified_half_bundle(tmp_path)
     reports = {}
     for name, extra in (("local", ("--jobs", "2")), ("ray", ("--executor", "ray", "--ray-address", ray_cluster))):
         done = run_sil_cli(str(bundle), "--mission", str(mission), "--certify", "--out", str(tmp_path / name),
