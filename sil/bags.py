@@ -139,6 +139,11 @@ def _odometry_fields(msg: Any) -> tuple[int, float, float, float, float, float, 
     )
 
 
+ODOMETRY_RIHS01 = "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0"
+"""The type hash of the standard nav_msgs/msg/Odometry (the same from Foxy to Jazzy)."""
+ODOMETRY_MD5 = "cd5e73d190d741a2f92e81eda573aca7"
+"""The ROS 1 md5sum of nav_msgs/Odometry."""
+
 _POSE_AND_TWIST = 680
 """Bytes from pose.pose.position to the end of twist.covariance: 7 + 36 + 6 + 36 doubles."""
 _TWIST_LINEAR_X = 344
@@ -174,6 +179,23 @@ class OdometryLayout:
             (child,) = struct.unpack_from("<I", raw, child_at)
             return child_at, 4 + ((child_at - 4 + 4 + child + 7) & ~7)
         except struct.error:
+            return None
+
+    def frame_ids(self, raw: bytes) -> tuple[str, str] | None:
+        """(header.frame_id, child_frame_id), or None when the bytes do not fit the layout."""
+        offsets = self._offsets(raw)
+        if offsets is None or len(raw) < offsets[1]:
+            return None
+        child_at = offsets[0]
+        (frame,) = struct.unpack_from("<I", raw, 12)
+        (child,) = struct.unpack_from("<I", raw, child_at)
+        # CDR strings count and carry their NUL; ROS 1 strings have none.
+        nul = 0 if self.ros1 else 1
+        if not self.ros1 and (frame < 1 or child < 1 or raw[15 + frame] != 0 or raw[child_at + 3 + child] != 0):
+            return None
+        try:
+            return (bytes(raw[16 : 16 + frame - nul]).decode(), bytes(raw[child_at + 4 : child_at + 4 + child - nul]).decode())
+        except UnicodeDecodeError:
             return None
 
     def decode(self, raw: bytes) -> tuple[int, float, float, float, float, float, float, float, float] | None:
@@ -232,6 +254,10 @@ class _Storage:
 
     def raw(self, topics: Sequence[str]) -> Iterator[tuple[str, int, bytes]]:
         """(topic, log time ns, serialized message), in log-time order."""
+        raise NotImplementedError
+
+    def definition_digest(self, msgtype: str) -> str | None:
+        """The digest of the definition messages of `msgtype` are read with (RIHS01, or ROS 1's MD5); None if unknown."""
         raise NotImplementedError
 
     def deserialize(self, topic: str, raw: bytes) -> Any:
@@ -354,9 +380,13 @@ class Bag:
 
         The fields needed sit at fixed offsets once the two frame-id strings are
         skipped, so messages are decoded with `struct` (`OdometryLayout`), about ten
-        times faster than a full deserialization. The first message is also
-        deserialized by rosbags and must agree to the bit, else (an unexpected layout)
-        every message goes through rosbags; so does any message of another length.
+        times faster than a full deserialization. That needs the standard definition,
+        which the type's digest in the bag proves (RIHS01 for ROS 2, MD5 for ROS 1), and
+        messages that all share one layout; then rosbags' deserializer is never built
+        (its code generation alone takes longer than decoding a few thousand messages).
+        Otherwise the first message is deserialized by rosbags and must agree with the
+        layout to the bit, else (a foreign definition) every message goes through
+        rosbags; so does any message of another length.
         """
         self.require_topic(topic, (ODOMETRY,), "topic")
         layout = OdometryLayout.ROS1 if self._storage.ros1 else OdometryLayout.CDR
@@ -364,14 +394,18 @@ class Bag:
         if not messages:
             msg = f"{self.path}: topic {topic}: has no messages"
             raise BagError(msg)
-        first = self._deserialize(topic, messages[0][1])
-        frame_id, child_frame_id = self._field(topic, first, lambda m: (str(m.header.frame_id), str(m.child_frame_id)))
-        full = self._field(topic, first, _odometry_fields)
-        fast = layout.decode(messages[0][1]) == full
-        decoded = layout.decode_all([raw for _, raw in messages]) if fast else None
-        if decoded is not None:
+        standard = self._storage.definition_digest(ODOMETRY) == (ODOMETRY_MD5 if self._storage.ros1 else ODOMETRY_RIHS01)
+        frames = layout.frame_ids(messages[0][1]) if standard else None
+        decoded = layout.decode_all([raw for _, raw in messages]) if frames is not None else None
+        if frames is not None and decoded is not None:
+            frame_id, child_frame_id = frames
             stamps, data = decoded
         else:
+            first = self._deserialize(topic, messages[0][1])
+            frame_id, child_frame_id = self._field(
+                topic, first, lambda m: (str(m.header.frame_id), str(m.child_frame_id)))
+            full = self._field(topic, first, _odometry_fields)
+            fast = layout.decode(messages[0][1]) == full
             header_ns: list[int] = [int(full[0])]
             rows: list[tuple[float, ...]] = [full[1:]]
             for _, raw in messages[1:]:
@@ -508,6 +542,13 @@ def _default_typestore(bag_format: BagFormat, distro: str | None) -> Any:
     return get_typestore(store if store is not None else Stores.ROS2_HUMBLE)
 
 
+def _digest(typestore: Any, msgtype: str, *, ros1: bool) -> str | None:
+    try:
+        return str(typestore.generate_msgdef(msgtype)[1] if ros1 else typestore.hash_rihs01(msgtype))
+    except Exception:  # an unknown type, or a definition rosbags cannot resolve: no fast path
+        return None
+
+
 FAST_MCAP_MAX_BYTES = 64 << 20
 """A complete single-file MCAP bag up to this size is read in one pass from memory (`_RosbagsStorage.raw`)."""
 
@@ -565,6 +606,9 @@ class _RosbagsStorage(_Storage):
             return None
         selected.sort(key=lambda m: m[1])
         return selected
+
+    def definition_digest(self, msgtype: str) -> str | None:
+        return _digest(self._reader.typestore, msgtype, ros1=self.ros1)
 
     def deserialize(self, topic: str, raw: bytes) -> Any:
         msgtype = self.topics[topic].msgtype
@@ -631,6 +675,9 @@ class _SalvagedMcap(_Storage):
         for channel_id, log_ns, raw in self._messages:
             if channel_id in wanted:
                 yield self._channels[channel_id].topic, log_ns, raw
+
+    def definition_digest(self, msgtype: str) -> str | None:
+        return _digest(self._typestore, msgtype, ros1=False)
 
     def deserialize(self, topic: str, raw: bytes) -> Any:
         msgtype = self.topics[topic].msgtype

@@ -24,7 +24,15 @@ from tests.sil.bagfactory import (
     typestore_of,
     write_bag,
 )
-from vcrl.sil.bags import BagError, OdometryLayout, _odometry_fields, open_bag, yaw_of_quaternion
+from vcrl.sil.bags import (
+    ODOMETRY_MD5,
+    ODOMETRY_RIHS01,
+    BagError,
+    OdometryLayout,
+    _odometry_fields,
+    open_bag,
+    yaw_of_quaternion,
+)
 
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 
@@ -295,7 +303,7 @@ def test_ros1_typestore_reads_header_seq(tmp_path: Path) -> None:
 @pytest.mark.parametrize("fmt", FORMATS)
 @pytest.mark.parametrize(
     ("frame_id", "child"),
-    [("odom", "base_link"), ("", ""), ("map", "b"), ("a_long_frame/x", "base_footprint_")],
+    [("odom", "base_link"), ("", ""), ("map", "b"), ("a_long_frame/x", "base_footprint_"), ("öd", "bäse")],
 )
 def test_fast_odometry_decoding_matches_rosbags(tmp_path: Path, fmt: str, frame_id: str, child: str) -> None:
     """Every string length (so every CDR alignment case) decodes to exactly what rosbags deserializes."""
@@ -320,6 +328,66 @@ def test_fast_odometry_decoding_matches_rosbags(tmp_path: Path, fmt: str, frame_
     # Bytes of another layout are refused, not misread.
     assert layout.decode(raws[0][:-8]) is None
     assert layout.decode(raws[0] + bytes(8)) is None
+
+
+def test_standard_odometry_digests_are_rosbags_own() -> None:
+    from rosbags.typesys import Stores, get_typestore
+
+    for store in (Stores.ROS2_FOXY, Stores.ROS2_HUMBLE, Stores.ROS2_JAZZY):
+        assert get_typestore(store).hash_rihs01(ODOM_TYPE) == ODOMETRY_RIHS01
+    assert get_typestore(Stores.ROS1_NOETIC).generate_msgdef(ODOM_TYPE)[1] == ODOMETRY_MD5
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_standard_odometry_is_read_without_rosbags_deserializer(tmp_path: Path, fmt: str) -> None:
+    """The bag's digest proves the standard layout: no message goes through rosbags (whose code generation is slow)."""
+    path = write_bag(tmp_path / "bag", fmt, [odometry_stream(fmt, arc(n=30), frame_id="ödom")])
+    with open_bag(path) as bag:
+        def refuse(topic: str, raw: bytes) -> None:
+            raise AssertionError("deserialized by rosbags")
+
+        bag._storage.deserialize = refuse  # type: ignore[method-assign]
+        track = bag.odometry("/odom")
+    assert (track.frame_id, track.child_frame_id, len(track)) == ("ödom", "base_link", 30)
+
+
+FOREIGN_ODOMETRY = """std_msgs/Header header
+string child_frame_id
+geometry_msgs/TwistWithCovariance twist
+geometry_msgs/PoseWithCovariance pose
+"""
+"""nav_msgs/Odometry as a fork might define it: the same bytes, the twist first (only the definition tells)."""
+
+
+def test_a_foreign_odometry_definition_goes_through_rosbags(tmp_path: Path) -> None:
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.EMPTY)
+    types = {name: definition for name, definition in get_typestore(Stores.ROS2_HUMBLE).fielddefs.items()
+             if name != ODOM_TYPE}
+    store.register({**types, **get_types_from_msg(FOREIGN_ODOMETRY, ODOM_TYPE)})
+    digest = store.hash_rihs01(ODOM_TYPE)
+    assert digest != ODOMETRY_RIHS01
+    standard = typestore_of("ros2-mcap")
+    trajectory = arc(n=12, omega=0.4)
+    path = tmp_path / "fork"
+    # The bag embeds the whole definition (the fork's Odometry and the standard types it uses).
+    msgdef, _ = store.generate_msgdef(ODOM_TYPE, ros_version=2)
+    with Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection("/odom", ODOM_TYPE, msgdef=msgdef, rihs01=digest)
+        for t, x, y, psi, v, omega in zip(trajectory.t, trajectory.x, trajectory.y, trajectory.psi, trajectory.v,
+                                          trajectory.omega, strict=True):
+            ns = EPOCH_NS + round(t * 1e9)
+            normal = odometry_message(standard, "ros2-mcap", ns, x, y, psi, v, omega)
+            fields = {name: getattr(normal, name) for name in ("header", "child_frame_id", "pose", "twist")}
+            message = store.types[ODOM_TYPE](**fields)
+            writer.write(connection, ns, store.serialize_cdr(message, ODOM_TYPE))
+    with open_bag(path) as bag:
+        assert bag._storage.definition_digest(ODOM_TYPE) == digest
+        track = bag.odometry("/odom")
+    np.testing.assert_array_equal(track.x, trajectory.x)
+    np.testing.assert_array_equal(track.v, trajectory.v)
+    np.testing.assert_array_equal(track.omega, trajectory.omega)
 
 
 @pytest.mark.parametrize("fmt", ["ros1", "ros2-mcap"])
