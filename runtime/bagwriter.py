@@ -85,6 +85,13 @@ SCHEMAS: Mapping[str, Schema] = {
     "std_msgs/msg/String": Schema(
         "string data\n", "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
     ),
+    # vcrl's own: one control tick (runtime.record.TickDiagnostics, then the recorder's drop count).
+    "vcrl_msgs/msg/TickDiagnostics": Schema(
+        "int64 tick\nfloat64 lateness\nfloat64 obs_age\nfloat64 inference_us\nfloat64 send_us\nstring state\n"
+        "string subtask\nfloat32[] obs\nfloat64 command_v\nfloat64 command_omega\nint64 odom\n"
+        "uint64 record_dropped\n",
+        "RIHS01_6476d335ae351875b788893d98ff17ebea4e911b1a85592259943610a77959fb",
+    ),
 }
 """The message types a bag written here may hold."""
 

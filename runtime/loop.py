@@ -21,7 +21,7 @@ import contextlib
 import math
 import os
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -274,6 +274,31 @@ def realtime(priority: int) -> Iterator[str]:
         os.sched_setscheduler(0, policy, param)
 
 
+class TickDiagnostics(NamedTuple):
+    """What the runtime did in one tick, as the loop hands it to its recorder (None: does not apply)."""
+
+    tick: int | None
+    """The loop's tick number (None when no timed loop ran the tick, as in a replay)."""
+    lateness: float | None
+    """How long after the tick's deadline the loop woke (s)."""
+    obs_age: float | None
+    """Age of the telemetry sample the tick used (s); None without a sample."""
+    inference_us: float | None
+    """Policy inference time (us); None when no policy ran."""
+    send_us: float
+    """Time to send the command (us)."""
+    state: str
+    """The mission state (`runtime.mission.MissionState` value)."""
+    subtask: str | None
+    """The active subtask."""
+    obs: npt.NDArray[np.float32] | Sequence[float] | None
+    """The observation the policy got (8 floats; the recorder copies an array at the call)."""
+    command: tuple[float, float]
+    """(v, omega) sent; zero when stopped."""
+    odom: int | None
+    """Index in /odom of the telemetry sample the tick used; None before the first."""
+
+
 class TickRecorder(Protocol):
     """What a tick writes to a flight record (`runtime.record.FlightRecorder` satisfies it)."""
 
@@ -283,7 +308,7 @@ class TickRecorder(Protocol):
 
     def event(self, stamp: float, event: dict[str, object]) -> None: ...
 
-    def diagnostics(self, stamp: float, values: dict[str, object]) -> None: ...
+    def diagnostics(self, stamp: float, tick: TickDiagnostics) -> None: ...
 
 
 class TimedPolicy:
@@ -404,21 +429,18 @@ class ControlTick:
             recorder.command(now, *command)
             for event in out.events:
                 recorder.event(event.stamp, event.as_dict())
-            recorder.diagnostics(
-                now,
-                {
-                    "tick": None if tick is None else tick.number,
-                    "lateness": None if tick is None else tick.woke - tick.deadline,
-                    "obs_age": age,
-                    "inference_us": None if out.command is None else self.timings.inference.last * 1e6,
-                    "send_us": self.timings.send.last * 1e6,
-                    "state": out.state.value,
-                    "subtask": out.subtask,
-                    "obs": out.obs,
-                    "command": list(command),
-                    # Which sample the tick used, so a replay feeds it exactly that one: its receive
-                    # stamp alone is ambiguous (samples can share one) and earlier than its use.
-                    "odom": None if telemetry is None else self._odom_index,
-                },
-            )
+            recorder.diagnostics(now, TickDiagnostics(
+                None if tick is None else tick.number,
+                None if tick is None else tick.woke - tick.deadline,
+                age,
+                None if out.command is None else self.timings.inference.last * 1e6,
+                self.timings.send.last * 1e6,
+                out.state.value,
+                out.subtask,
+                out.obs,
+                command,
+                # Which sample the tick used, so a replay feeds it exactly that one: its receive
+                # stamp alone is ambiguous (samples can share one) and earlier than its use.
+                None if telemetry is None else self._odom_index,
+            ))
         self.timings.work.add(time.perf_counter() - start)

@@ -21,16 +21,21 @@ Topics, and exactly what each message holds:
   The recorder adds one event itself when it closes: `{"stamp", "from": null,
   "to": null, "subtask": null, "reason": "record_closed", "detail": {"dropped": N,
   "written": {topic: count}}}`.
-- `/vcrl/diagnostics` (std_msgs/msg/String): JSON object per tick with the
-  caller's fields (`DIAGNOSTICS_FIELDS` lists what the daemon writes), `stamp`
-  replaced by the bag time (int ns) and `record_dropped` added: the number of
-  messages this recorder had dropped when the call was made (queue full), so a
-  gap is visible where it happened, not only at the end.
+- `/vcrl/diagnostics` (vcrl_msgs/msg/TickDiagnostics, defined in
+  `runtime.bagwriter.SCHEMAS`): one
+  per tick, the `runtime.loop.TickDiagnostics` the loop passed, plus `record_dropped`: the
+  number of messages this recorder had dropped when the call was made (queue
+  full), so a gap is visible where it happened, not only at the end. A typed
+  message, so Foxglove and PlotJuggler plot each field directly (the definition
+  is in the bag), and packed with `struct` in a microsecond where a JSON object
+  took ten. What does not apply is written as NaN (floats), -1 (indices), an
+  empty string or an empty obs, and read back as None. Records written before
+  (diagnostics as std_msgs/msg/String JSON) are still read.
 
-Numpy arrays among the values are copied to lists when the call is made (so a
-reused buffer cannot change what gets written); other values should be JSON-able
-(anything else is written as `str(value)`). Non-finite floats are kept, as the
-tokens NaN / Infinity / -Infinity (Python's `json` reads them back): the value
+Event values should be JSON-able (anything else is written as `str(value)`);
+numpy arrays among them, and a tick's obs, are copied when the call is made (so
+a reused buffer cannot change what gets written). Non-finite floats are kept, as
+the tokens NaN / Infinity / -Infinity (Python's `json` reads them back): the value
 that caused a fault is exactly what a record must show.
 
 Never blocking the loop: the calls append to a bounded queue and return; when
@@ -49,6 +54,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -56,7 +62,7 @@ import shutil
 import struct
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -65,10 +71,12 @@ import numpy as np
 
 from vcrl.core.errors import ConfigError
 from vcrl.runtime import mcapio
-from vcrl.runtime.bagwriter import BagWriter, message_record
+from vcrl.runtime.bagwriter import SCHEMAS, BagWriter, message_record
 
 if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
+
+    from vcrl.runtime.loop import TickDiagnostics
 
 ODOM_TOPIC = "/odom"
 CMD_TOPIC = "/cmd_vel"
@@ -77,7 +85,8 @@ DIAGNOSTICS_TOPIC = "/vcrl/diagnostics"
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 TWIST_TYPE = "geometry_msgs/msg/Twist"
 STRING_TYPE = "std_msgs/msg/String"
-TOPICS = {ODOM_TOPIC: ODOM_TYPE, CMD_TOPIC: TWIST_TYPE, EVENTS_TOPIC: STRING_TYPE, DIAGNOSTICS_TOPIC: STRING_TYPE}
+TICK_TYPE = "vcrl_msgs/msg/TickDiagnostics"
+TOPICS = {ODOM_TOPIC: ODOM_TYPE, CMD_TOPIC: TWIST_TYPE, EVENTS_TOPIC: STRING_TYPE, DIAGNOSTICS_TOPIC: TICK_TYPE}
 SITE_FRAME = "site"
 BODY_FRAME = "base_link"
 
@@ -87,12 +96,9 @@ DIAGNOSTICS_FIELDS = (
     "stamp", "tick", "lateness", "obs_age", "inference_us", "send_us", "state", "subtask", "obs", "command",
     "odom", "record_dropped",
 )
-"""A tick: bag time (int ns), tick index, wake lateness past the deadline (s), observation age (s),
-inference and send times (us), state, subtask (or null), observation (8 floats or null), command
-[v, omega], the index in /odom of the telemetry sample the tick used (null before the first), and
-the recorder's drop count."""
+"""A tick read back (`read_record`, `decode_tick`): bag time (int ns), then `TickDiagnostics`' fields
+(`runtime.loop.TickDiagnostics`, `command` as [v, omega]) and the recorder's drop count; None where a field does not apply."""
 RECORD_CLOSED = "record_closed"
-
 
 
 CHANNELS = {topic: n for n, topic in enumerate(TOPICS, 1)}
@@ -104,11 +110,13 @@ def _stamp_ns(stamp: float) -> int:
     return round(stamp * 1e9)
 
 
-def _typestore() -> Typestore:
-    """A rosbags type store for reading records back (writing needs none: `runtime.bagwriter`)."""
-    from rosbags.typesys import Stores, get_typestore
+def record_typestore() -> Typestore:
+    """A rosbags type store for reading records back (writing needs none: `runtime.bagwriter`), vcrl's types included."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-    return get_typestore(Stores.ROS2_JAZZY)
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg(SCHEMAS[TICK_TYPE].definition, TICK_TYPE))
+    return store
 
 
 def _jsonable(values: Mapping[str, object]) -> dict[str, object]:
@@ -218,19 +226,11 @@ class FlightRecorder:
         payload["stamp"] = stamp_ns = _stamp_ns(self.clock_offset + stamp)
         self._put((_EVENTS, stamp_ns, payload))
 
-    def diagnostics(self, stamp: float, values: dict[str, object]) -> None:
-        """One tick's diagnostics (fields as `DIAGNOSTICS_FIELDS`); `stamp` (s) becomes its bag time.
-
-        The recorder keeps `values` (a fresh dict per call: it is written as it is, later):
-        numpy arrays in it are replaced by lists now, and `record_dropped` and `stamp` are set.
-        """
-        for key, value in values.items():
-            if type(value) is np.ndarray:
-                values[key] = value.tolist()
-        stamp_ns = round((self.clock_offset + stamp) * 1e9)
-        values["record_dropped"] = self._dropped
-        values["stamp"] = stamp_ns
-        self._put((_DIAGNOSTICS, stamp_ns, values))
+    def diagnostics(self, stamp: float, tick: TickDiagnostics) -> None:
+        """One tick's diagnostics; `stamp` (s) becomes its bag time."""
+        obs = tick.obs
+        self._put((_DIAGNOSTICS, round((self.clock_offset + stamp) * 1e9),
+                   (tick, obs.tolist() if type(obs) is np.ndarray else obs, self._dropped)))
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -407,6 +407,46 @@ _ODOM_RECORD = struct.Struct(f"<BQHIQQ4siI{len(_FRAMES)}s7d288x6d288x")
 """A whole MCAP Message record of /odom: `bagwriter.MESSAGE_HEADER`, then its CDR, in one pack."""
 _TWIST_RECORD = struct.Struct("<BQHIQQ4s6d")
 _STRING_RECORD = struct.Struct("<BQHIQQ4sI")
+_NAN = math.nan
+
+
+class _TickLayout(NamedTuple):
+    record: struct.Struct
+    state: bytes
+    subtask: bytes
+
+
+@functools.lru_cache(maxsize=1024)
+def _tick_layout(state: str, subtask: str, observations: int) -> _TickLayout:
+    """The MCAP Message record of a TickDiagnostics with these strings and this many obs values.
+
+    CDR aligns each field to its size, counted from after the 4-byte encapsulation
+    header; the strings and the obs length fix every offset, so one `struct` packs it all.
+    """
+    encoded = state.encode("utf-8"), subtask.encode("utf-8")
+    offset = 40  # tick and four float64s
+    layout = "<BQHIQQ4sq4d"
+    for text in encoded:
+        offset += 4 + len(text) + 1
+        layout += f"I{len(text) + 1}s{-offset % 4}x"  # 's' pads the text with its NUL
+        offset += -offset % 4
+    offset += 4 + 4 * observations
+    layout += f"I{observations}f{-offset % 8}x2dqQ"
+    return _TickLayout(struct.Struct(layout), *encoded)
+
+
+def _tick_data(payload: tuple[TickDiagnostics, Sequence[float] | None, int], stamp: int, channel: int) -> bytes:
+    tick, obs, dropped = payload
+    obs = obs or ()
+    layout = _tick_layout(tick.state, tick.subtask or "", len(obs))
+    number, lateness, age, inference, odom = tick.tick, tick.lateness, tick.obs_age, tick.inference_us, tick.odom
+    v, omega = tick.command
+    return layout.record.pack(
+        0x05, layout.record.size - 9, channel, 0, stamp, stamp, _CDR_LE, -1 if number is None else number,
+        _NAN if lateness is None else lateness, _NAN if age is None else age,
+        _NAN if inference is None else inference, tick.send_us, len(layout.state) + 1, layout.state,
+        len(layout.subtask) + 1, layout.subtask, len(obs), *obs, v, omega, -1 if odom is None else odom, dropped,
+    )
 
 
 def _encode(channel: int, stamp: int, payload: Any) -> bytes:
@@ -427,12 +467,68 @@ def _encode(channel: int, stamp: int, payload: Any) -> bytes:
     if channel == _CMD:
         v, omega = payload
         return _TWIST_RECORD.pack(0x05, 22 + 52, channel, 0, stamp, stamp, _CDR_LE, v, 0.0, 0.0, 0.0, 0.0, omega)
+    if channel == _DIAGNOSTICS:
+        return _tick_data(payload, stamp, channel)
     text = _JSON.encode(payload).encode("utf-8")
     # std_msgs/String: the CDR header, then the string's length with its NUL, the text, the NUL.
     return _STRING_RECORD.pack(0x05, 22 + 9 + len(text), channel, 0, stamp, stamp, _CDR_LE, len(text) + 1) + text + b"\x00"
 
 
 # --- reading -----------------------------------------------------------------------------------
+
+
+_TICK_HEAD = struct.Struct("<q4d")
+_TICK_TAIL = struct.Struct("<2dqQ")
+_U32 = struct.Struct("<I")
+
+
+def decode_tick(raw: bytes | memoryview) -> dict[str, Any]:
+    """A /vcrl/diagnostics message (CDR TickDiagnostics) as a dict of `DIAGNOSTICS_FIELDS` but `stamp`.
+
+    Raises ValueError when the bytes are not one TickDiagnostics (wrong header, a string
+    without its NUL or not UTF-8, lengths past the end, bytes left over).
+    """
+    data = bytes(raw)
+    if data[:4] != _CDR_LE:
+        msg = f"expected little-endian CDR (header 00 01 00 00), got {data[:4].hex(' ')}"
+        raise ValueError(msg)
+    try:
+        number, lateness, age, inference, send = _TICK_HEAD.unpack_from(data, 4)
+        offset = 4 + _TICK_HEAD.size
+        texts = []
+        for _ in range(2):
+            (size,) = _U32.unpack_from(data, offset)
+            end = offset + 4 + size
+            if size < 1 or end > len(data) or data[end - 1] != 0:
+                msg = f"a string of {size} bytes at offset {offset} does not fit the message ({len(data)} bytes)"
+                raise ValueError(msg)
+            texts.append(data[offset + 4 : end - 1].decode("utf-8"))
+            offset = end + (-(end - 4) % 4)
+        (count,) = _U32.unpack_from(data, offset)
+        offset += 4
+        if offset + 4 * count > len(data):
+            msg = f"{count} obs values at offset {offset} do not fit the message ({len(data)} bytes)"
+            raise ValueError(msg)
+        obs = list(struct.unpack_from(f"<{count}f", data, offset))
+        offset += 4 * count
+        offset += -(offset - 4) % 8
+        v, omega, odom, dropped = _TICK_TAIL.unpack_from(data, offset)
+    except struct.error as exc:
+        msg = f"the message ends early ({len(data)} bytes): {exc}"
+        raise ValueError(msg) from exc
+    if offset + _TICK_TAIL.size != len(data):
+        msg = f"expected {offset + _TICK_TAIL.size} bytes, got {len(data)}"
+        raise ValueError(msg)
+    state, subtask = texts
+
+    def given(value: float) -> float | None:
+        return None if math.isnan(value) else value
+
+    return {
+        "tick": None if number < 0 else number, "lateness": given(lateness), "obs_age": given(age),
+        "inference_us": given(inference), "send_us": send, "state": state, "subtask": subtask or None,
+        "obs": obs or None, "command": [v, omega], "odom": None if odom < 0 else odom, "record_dropped": dropped,
+    }
 
 
 class OdomSample(NamedTuple):
@@ -505,14 +601,15 @@ def _mcap_file(path: Path) -> Path:
     return files[0]
 
 
-def _record_messages(path: Path) -> Iterator[tuple[str, int, bytes]]:
-    """(topic, log time ns, CDR bytes) of a closed record: one MCAP file, or a rosbag2 directory."""
+def _record_messages(path: Path) -> Iterator[tuple[str, str, int, bytes]]:
+    """(topic, message type, log time ns, CDR bytes) of a closed record: one MCAP file, or a rosbag2 directory."""
     from rosbags.rosbag2 import Reader
 
     if path.is_file():
         scanned = _scan(path)
         for cid, stamp, raw in scanned.messages:
-            yield scanned.channels[cid][0], stamp, bytes(raw)
+            topic, schema, _ = scanned.channels[cid]
+            yield topic, scanned.schemas[schema][0] if schema in scanned.schemas else "", stamp, bytes(raw)
         return
     if not path.exists() and staging_directory(path).is_dir():
         msg = f"{path}: the record was not closed (killed while recording?): run `vcrl record recover {path}`"
@@ -523,16 +620,16 @@ def _record_messages(path: Path) -> Iterator[tuple[str, int, bytes]]:
         raise ConfigError(msg)
     with Reader(path) as reader:
         for connection, stamp, raw in reader.messages():
-            yield connection.topic, stamp, raw
+            yield connection.topic, connection.msgtype, stamp, raw
 
 
 def read_record(path: str | Path) -> FlightRecord:
     """Read a closed (or recovered) flight record back into lists."""
 
     path = Path(path)
-    store = _typestore()
+    store = record_typestore()
     record = FlightRecord(path)
-    for topic, stamp, raw in _record_messages(path):
+    for topic, msgtype, stamp, raw in _record_messages(path):
         if topic == ODOM_TOPIC:
             m: Any = store.deserialize_cdr(raw, ODOM_TYPE)
             q, twist = m.pose.pose.orientation, m.twist.twist
@@ -546,7 +643,14 @@ def read_record(path: str | Path) -> FlightRecord:
         elif topic == CMD_TOPIC:
             t: Any = store.deserialize_cdr(raw, TWIST_TYPE)
             record.commands.append(CommandSample(stamp, t.linear.x, t.angular.z))
-        elif topic in (EVENTS_TOPIC, DIAGNOSTICS_TOPIC):
+        elif topic == DIAGNOSTICS_TOPIC and msgtype == TICK_TYPE:
+            try:
+                values = decode_tick(raw)
+            except ValueError as exc:
+                msg = f"{path}: {DIAGNOSTICS_TOPIC} message {len(record.diagnostics)}: {exc}"
+                raise ConfigError(msg) from exc
+            record.diagnostics.append({"stamp": stamp, **values})
+        elif topic in (EVENTS_TOPIC, DIAGNOSTICS_TOPIC):  # diagnostics as JSON: a record from before TICK_TYPE
             text: Any = store.deserialize_cdr(raw, STRING_TYPE)
             values = json.loads(text.data)
             (record.events if topic == EVENTS_TOPIC else record.diagnostics).append(values)
@@ -592,7 +696,7 @@ def recover(path: str | Path) -> RecoveryReport:
     if staging != path:
         if path.is_file():  # moved into place only after a clean close
             counts = dict.fromkeys(TOPICS, 0)
-            for topic, _, _ in _record_messages(path):
+            for topic, _, _, _ in _record_messages(path):
                 counts[topic] = counts.get(topic, 0) + 1
             return RecoveryReport(path, True, counts, 0)
         report = recover(staging)

@@ -455,6 +455,11 @@ class Bag:
             omega=np.asarray(omega, dtype=np.float64),
         )
 
+    def serialized(self, topic: str, msgtype: str) -> list[tuple[int, bytes]]:
+        """(log time ns, serialized bytes) of every message of a topic of type `msgtype`, for a caller's own decoder."""
+        self.require_topic(topic, (msgtype,), "topic")
+        return list(self._raw(topic))
+
     def strings(self, topic: str) -> list[StringMessage]:
         """All messages of a std_msgs/String topic."""
         self.require_topic(topic, (STRING,), "topic")

@@ -3,7 +3,7 @@
 `runtime.record.read_record` deserializes every message with rosbags (its type store
 alone costs a tenth of a second), and `sil.assess.assess_record` opens the same bag
 again for the poses; per SIL run that was about half a CPU second of the harness's.
-The record is vcrl's own, so its four topics have fixed CDR layouts: here its one
+The record is vcrl's own, so its four topics have known CDR layouts: here its one
 MCAP file is walked with `runtime.mcapio` and each message decoded with `struct`
 (Odometry with `sil.bags.OdometryLayout`), once for both uses, in rosbags' order
 (stable by log time over the file's order). The same bytes give the same numbers:
@@ -32,10 +32,12 @@ from vcrl.runtime.record import (
     DIAGNOSTICS_TOPIC,
     EVENTS_TOPIC,
     ODOM_TOPIC,
+    TICK_TYPE,
     TOPICS,
     CommandSample,
     FlightRecord,
     OdomSample,
+    decode_tick,
     read_record,
 )
 from vcrl.sil.assess import Course, RecordTrace, trace_of_poses
@@ -126,8 +128,10 @@ def _decode(path: Path) -> _Decoded | None:
             return None
         linear_x, _, _, _, _, angular_z = _TWIST.unpack_from(raw, 4)
         record.commands.append(CommandSample(log_ns, linear_x, angular_z))
+    msgtypes = {topic: found.schemas.get(found.channels[cid][1], ("",))[0] for cid, topic in topics.items()}
     texts: dict[str, list[tuple[int, str]]] = {}
-    for topic in (EVENTS_TOPIC, DIAGNOSTICS_TOPIC):
+    # Diagnostics as JSON text: a record written before they were TickDiagnostics.
+    for topic in (EVENTS_TOPIC,) if msgtypes.get(DIAGNOSTICS_TOPIC) == TICK_TYPE else (EVENTS_TOPIC, DIAGNOSTICS_TOPIC):
         texts[topic] = []
         for log_ns, raw in by_topic[topic]:
             text = _string(raw)
@@ -135,7 +139,13 @@ def _decode(path: Path) -> _Decoded | None:
                 return None
             texts[topic].append((log_ns, text))
     record.events.extend(json.loads(text) for _, text in texts[EVENTS_TOPIC])
-    record.diagnostics.extend(json.loads(text) for _, text in texts[DIAGNOSTICS_TOPIC])
+    if DIAGNOSTICS_TOPIC in texts:
+        record.diagnostics.extend(json.loads(text) for _, text in texts[DIAGNOSTICS_TOPIC])
+    else:
+        try:
+            record.diagnostics.extend({"stamp": log_ns, **decode_tick(raw)} for log_ns, raw in by_topic[DIAGNOSTICS_TOPIC])
+        except ValueError:
+            return None
     yaw = np.asarray([yaw_of_quaternion(*q) for q in data[:, 2:6].tolist()], dtype=np.float64)
     columns = (data[:, 0].copy(), data[:, 1].copy(), yaw, data[:, 6].copy(), data[:, 7].copy())
     return _Decoded(record, header_ns, columns, texts[EVENTS_TOPIC])

@@ -52,7 +52,14 @@ from vcrl.core.observation import OBS_NAMES
 from vcrl.runtime.daemon import build_mission
 from vcrl.runtime.loop import ControlTick, TickRecorder, TickTimings
 from vcrl.runtime.mission import MissionConfig, MissionState, TickOutput
-from vcrl.runtime.record import DIAGNOSTICS_TOPIC, EVENTS_TOPIC, STRING_TYPE, FlightRecorder
+from vcrl.runtime.record import (
+    DIAGNOSTICS_TOPIC,
+    EVENTS_TOPIC,
+    STRING_TYPE,
+    TICK_TYPE,
+    FlightRecorder,
+    decode_tick,
+)
 from vcrl.runtime.safety import SafetyConfig, SafetyMonitor
 from vcrl.runtime.telemetry import Telemetry, VehicleStatus
 from vcrl.sil.assess import Poses, first_pose_alignment
@@ -221,12 +228,35 @@ def _command_times(
     return _relative_seconds(commands.log_ns + offset, origin_ns)
 
 
+def _diagnostics(bag: Any, msgtype: str) -> list[tuple[int, Any]]:
+    """(log time ns, values) of the record's ticks: TickDiagnostics, or JSON text in older records."""
+    rows: list[tuple[int, Any]] = []
+    if msgtype == TICK_TYPE:
+        for n, (log_ns, raw) in enumerate(bag.serialized(DIAGNOSTICS_TOPIC, TICK_TYPE)):
+            try:
+                rows.append((log_ns, decode_tick(raw)))
+            except ValueError as exc:
+                msg = f"{bag.path}: {DIAGNOSTICS_TOPIC} message {n}: expected a {TICK_TYPE}: {exc}"
+                raise ReplayError(msg) from exc
+        return rows
+    for n, row in enumerate(bag.strings(DIAGNOSTICS_TOPIC)):
+        try:
+            rows.append((row.log_ns, json.loads(row.data)))
+        except json.JSONDecodeError as exc:
+            msg = (
+                f"{bag.path}: {DIAGNOSTICS_TOPIC} message {n}: expected a JSON object with state, subtask, obs and "
+                f"command (runtime.record.DIAGNOSTICS_FIELDS), got {row.data[:120]!r}"
+            )
+            raise ReplayError(msg) from exc
+    return rows
+
+
 def _recorded_ticks(bag: Any, origin_ns: int) -> RecordedTicks | None:
     """The record's ticks, when the bag is a vcrl flight record (it has /vcrl/diagnostics)."""
     topic = bag.topics.get(DIAGNOSTICS_TOPIC)
-    if topic is None or topic.msgtype != STRING_TYPE:
+    if topic is None or topic.msgtype not in (TICK_TYPE, STRING_TYPE):
         return None
-    rows = bag.strings(DIAGNOSTICS_TOPIC)
+    rows = _diagnostics(bag, topic.msgtype)
     if not rows:
         return None
     states: list[str] = []
@@ -235,9 +265,8 @@ def _recorded_ticks(bag: Any, origin_ns: int) -> RecordedTicks | None:
     commands: list[tuple[float, float]] = []
     used: list[int | None] = []
     says = True
-    for n, row in enumerate(rows):
+    for n, (_, values) in enumerate(rows):
         try:
-            values = json.loads(row.data)
             state, subtask, obs, command = values["state"], values["subtask"], values["obs"], values["command"]
             observations.append(None if obs is None else tuple(float(o) for o in obs))
             commands.append((float(command[0]), float(command[1])))
@@ -246,10 +275,10 @@ def _recorded_ticks(bag: Any, origin_ns: int) -> RecordedTicks | None:
             if odom is not None and (isinstance(odom, bool) or not isinstance(odom, int) or odom < 0):
                 raise TypeError(odom)
             used.append(odom)
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
             msg = (
                 f"{bag.path}: {DIAGNOSTICS_TOPIC} message {n}: expected a JSON object with state, subtask, obs and "
-                f"command (runtime.record.DIAGNOSTICS_FIELDS), got {row.data[:120]!r}"
+                f"command (runtime.record.DIAGNOSTICS_FIELDS), got {str(values)[:120]!r}"
             )
             raise ReplayError(msg) from exc
         states.append(str(state))
@@ -268,7 +297,7 @@ def _recorded_ticks(bag: Any, origin_ns: int) -> RecordedTicks | None:
                 events.append(((row.log_ns - origin_ns) / 1e9, str(event.get("reason")), str(event.get("detail"))))
             elif event.get("reason") == BUNDLE_NOTICE and (found := _SHA256.search(str(event.get("detail")))):
                 bundle_sha256 = found.group(0)
-    t = _relative_seconds(np.array([row.log_ns for row in rows], dtype=np.int64), origin_ns)
+    t = _relative_seconds(np.array([log_ns for log_ns, _ in rows], dtype=np.int64), origin_ns)
     return RecordedTicks(
         t, tuple(states), tuple(subtasks), tuple(observations), tuple(commands), tuple(events), bundle_sha256,
         tuple(used) if says else None,

@@ -88,12 +88,13 @@ def test_the_daemon_starts_without_what_it_does_not_use(tmp_path: Path) -> None:
 
 RECORDING = """
 import json, sys
+from vcrl.runtime.loop import TickDiagnostics
 from vcrl.runtime.record import FlightRecorder
 with FlightRecorder({path!r}) as recorder:
     for i in range(200):
         recorder.odom(i / 80, 0.1 * i, 0.0, 0.0, 1.0, 0.0)
         recorder.command(i / 80, 1.0, 0.0)
-        recorder.diagnostics(i / 80, {{"tick": i}})
+        recorder.diagnostics(i / 80, TickDiagnostics(i, 0.0, 0.01, 9.0, 2.0, "executing", "c0", [0.5] * 8, (1.0, 0.0), i))
 assert recorder.close().error is None
 print(json.dumps(sorted(m for m in ("rosbags", "yaml", "ruamel") if m in sys.modules)))
 """

@@ -13,16 +13,19 @@ from vcrl.runtime.bagwriter import SCHEMAS, BagWriter, message_record
 from vcrl.runtime.mcapio import scan
 
 TOPICS = {"/odom": "nav_msgs/msg/Odometry", "/cmd_vel": "geometry_msgs/msg/Twist",
-          "/vcrl/events": "std_msgs/msg/String", "/vcrl/diagnostics": "std_msgs/msg/String"}
+          "/vcrl/events": "std_msgs/msg/String", "/vcrl/diagnostics": "vcrl_msgs/msg/TickDiagnostics"}
 
 
 def _store():  # type: ignore[no-untyped-def]
-    from rosbags.typesys import Stores, get_typestore
+    """ROS 2 Jazzy's type store, with vcrl's own types parsed from the definitions the bag declares."""
+    from vcrl.runtime.record import record_typestore
 
-    return get_typestore(Stores.ROS2_JAZZY)
+    return record_typestore()
 
 
 def test_the_schemas_are_the_type_stores() -> None:
+    """The standard types' text and hash are Jazzy's; vcrl's own definition is in the form rosbags
+    generates (so a bag rosbags writes is the same) and its hash is the one rosbags computes."""
     store = _store()
     for msgtype, schema in SCHEMAS.items():
         assert schema.definition == store.generate_msgdef(msgtype, ros_version=2)[0], msgtype

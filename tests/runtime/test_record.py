@@ -16,6 +16,7 @@ import pytest
 
 from tests.fixtures.bundles import REPO_ROOT
 from vcrl.core.errors import ConfigError
+from vcrl.runtime.loop import TickDiagnostics
 from vcrl.runtime.record import (
     CMD_TOPIC,
     DIAGNOSTICS_TOPIC,
@@ -30,6 +31,14 @@ from vcrl.runtime.record import (
 T0 = 1_767_225_600.0  # 2026-01-01 UTC, on the loop's wall-aligned clock
 
 
+def tick(number: int | None, **fields: object) -> TickDiagnostics:
+    """A tick's diagnostics: `fields` over a stopped tick with nothing else known."""
+    values: dict[str, object] = {"tick": number, "lateness": None, "obs_age": None, "inference_us": None,
+                                 "send_us": 1.5, "state": "ready", "subtask": None, "obs": None,
+                                 "command": (0.0, 0.0), "odom": None}
+    return TickDiagnostics(**{**values, **fields})  # type: ignore[arg-type]
+
+
 def _write_ticks(recorder: FlightRecorder, n: int, obs: np.ndarray) -> None:
     """Tick i: odom at x=i, command (i/n, -i/n), diagnostics with the shared (mutated) observation buffer."""
     for i in range(n):
@@ -38,8 +47,9 @@ def _write_ticks(recorder: FlightRecorder, n: int, obs: np.ndarray) -> None:
         recorder.odom(stamp - 0.004, float(i), -0.5 * i, psi, 1.0 + i / n, 0.25)
         recorder.command(stamp, i / n, -i / n)
         obs[:] = i
-        recorder.diagnostics(stamp, {"tick": i, "state": "executing", "subtask": "c0", "obs": obs,
-                                     "command": [i / n, -i / n], "lateness": math.nan if i == 3 else 1e-5})
+        recorder.diagnostics(stamp, tick(i, state="executing", subtask="c0", obs=obs, command=(i / n, -i / n),
+                                         lateness=None if i == 3 else 1e-5, obs_age=0.004, inference_us=9.5,
+                                         odom=i))
         if i % 50 == 0:
             recorder.event(stamp, {"from": "ready", "to": "executing", "subtask": "c0", "reason": "tick50",
                                    "detail": f"tick {i}"})
@@ -69,7 +79,11 @@ def test_roundtrip_every_tick_exactly(tmp_path: Path, background: bool, n: int) 
     assert [d["tick"] for d in record.diagnostics] == list(range(n))
     # The buffer was copied at each call, not read later by the writer thread.
     assert [d["obs"] for d in record.diagnostics] == [[float(i)] * 8 for i in range(n)]
-    assert math.isnan(record.diagnostics[3]["lateness"]) and record.diagnostics[4]["lateness"] == 1e-5
+    assert record.diagnostics[3]["lateness"] is None and record.diagnostics[4]["lateness"] == 1e-5
+    assert [d["command"] for d in record.diagnostics] == [[i / n, -i / n] for i in range(n)]
+    assert [d["odom"] for d in record.diagnostics] == list(range(n))
+    assert {(d["state"], d["subtask"], d["obs_age"], d["inference_us"], d["send_us"]) for d in record.diagnostics} == {
+        ("executing", "c0", 0.004, 9.5, 1.5)}
     assert all(d["record_dropped"] == 0 for d in record.diagnostics)
     assert [d["stamp"] for d in record.diagnostics] == [c.stamp for c in record.commands]
     assert [e["detail"] for e in record.events[:-1]] == [f"tick {i}" for i in range(0, n, 50)]
@@ -88,7 +102,7 @@ def test_a_failed_batch_stops_the_record_and_counts_what_it_did_not_write(tmp_pa
     recorder = FlightRecorder(tmp_path / "flight", background=False).open()
     for i in range(10):
         recorder.command(T0 + i / 80.0, 0.5, 0.0)
-    recorder.diagnostics(T0 + 0.2, {"tick": 10, "value": Unprintable()})
+    recorder.event(T0 + 0.2, {"reason": "tick10", "value": Unprintable()})
     recorder.command(T0 + 0.3, 0.5, 0.0)
     summary = recorder.close()
     assert summary.error is not None and "no text" in summary.error
@@ -104,7 +118,7 @@ def test_what_is_offered_after_a_write_error_is_counted_as_dropped(tmp_path: Pat
     recorder = FlightRecorder(tmp_path / "flight", background=False).open()
     for i in range(3000):  # the first batch (4,096 messages) holds the bad value and fails mid-flight
         recorder.command(T0 + i / 80.0, 0.5, 0.0)
-        recorder.diagnostics(T0 + i / 80.0, {"tick": i, "value": Unprintable() if i == 5 else None})
+        recorder.event(T0 + i / 80.0, {"reason": "tick", "value": Unprintable() if i == 5 else None})
     assert recorder.error is not None and "no text" in recorder.error
     summary = recorder.close()
     assert sum(summary.written.values()) + summary.dropped == 6000
@@ -138,10 +152,10 @@ def test_overflow_drops_the_newest_and_records_the_count(tmp_path: Path) -> None
     with FlightRecorder(path, queue_size=8) as recorder:
         start = time.perf_counter()
         for i in range(pushed):
-            recorder.diagnostics(T0 + i * 1e-3, {"tick": i})
+            recorder.diagnostics(T0 + i * 1e-3, tick(i))
         elapsed = time.perf_counter() - start
         time.sleep(0.1)  # let the writer drain, so the last ticks get in and report the count so far
-        recorder.diagnostics(T0 + 10.0, {"tick": pushed})
+        recorder.diagnostics(T0 + 10.0, tick(pushed))
     summary = recorder.close()
     record = read_record(path)
     ticks = [d["tick"] for d in record.diagnostics]
@@ -174,6 +188,7 @@ def test_lifecycle_errors(tmp_path: Path) -> None:
 KILLED_WRITER = textwrap.dedent(
     """
     import sys, time
+    from vcrl.runtime.loop import TickDiagnostics
     from vcrl.runtime.record import FlightRecorder
     recorder = FlightRecorder(sys.argv[1], flush_interval=0.05).open()
     i, reported = 0, -1
@@ -181,7 +196,7 @@ KILLED_WRITER = textwrap.dedent(
         stamp = 1767225600.0 + i / 400.0
         recorder.odom(stamp, float(i), 0.0, 0.0, 1.0, 0.0)
         recorder.command(stamp, 1.0, 0.0)
-        recorder.diagnostics(stamp, {"tick": i})
+        recorder.diagnostics(stamp, TickDiagnostics(i, None, None, None, 1.0, "executing", "c0", None, (1.0, 0.0), i))
         i += 1
         if recorder.flushed != reported:
             reported = recorder.flushed

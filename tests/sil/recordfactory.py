@@ -126,3 +126,27 @@ def fly(
                 if woke >= stop_at:
                     break
     return record
+
+
+def with_json_diagnostics(record: Path, out: Path) -> Path:
+    """`record` as vcrl wrote it before ticks were TickDiagnostics: /vcrl/diagnostics as std_msgs/String JSON
+    (the same values, `stamp` included), every other message as it is."""
+    import json
+
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+
+    from vcrl.runtime.record import DIAGNOSTICS_TOPIC, STRING_TYPE, decode_tick, record_typestore
+
+    store = record_typestore()
+    with Reader(record) as reader:
+        messages = [(c.topic, c.msgtype, t, raw) for c, t, raw in reader.messages()]
+    with Writer(out, version=8, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {}
+        for topic, msgtype, stamp, raw in messages:
+            if topic == DIAGNOSTICS_TOPIC:
+                text = json.dumps({"stamp": stamp, **decode_tick(raw)}, allow_nan=True, separators=(",", ":"))
+                raw, msgtype = store.serialize_cdr(store.types[STRING_TYPE](data=text), STRING_TYPE), STRING_TYPE
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            writer.write(connections[topic], stamp, raw)
+    return out

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.sil.recordfactory import fly
+from tests.sil.recordfactory import fly, with_json_diagnostics
 from vcrl.core.errors import ConfigError
 from vcrl.runtime import mcapio
 from vcrl.runtime.bundle import load_bundle
@@ -50,6 +50,17 @@ def test_the_record_and_its_trace_are_what_rosbags_reads(flown: tuple[Path, Cour
     assert trace is not None
     assert_same_trace(trace, assess_record(str(path), course))
     assert trace.segmented_by == "events" and trace.attempts
+
+
+def test_a_record_with_json_diagnostics_reads_as_before(flown: tuple[Path, Course], tmp_path: Path) -> None:
+    """Records written before ticks were TickDiagnostics: the same values from both readers."""
+    path, _ = flown
+    legacy = with_json_diagnostics(path, tmp_path / "legacy")
+    typed = read_record(path)
+    slow = read_record(legacy)
+    assert slow.diagnostics == typed.diagnostics and slow.events == typed.events
+    assert flightrecord._decode(legacy) is not None, "the old layout takes the fast path too"
+    assert dataclasses.replace(read_flight_record(legacy), path=path) == typed
 
 
 def _copy(path: Path, tmp_path: Path) -> Path:

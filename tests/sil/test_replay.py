@@ -21,16 +21,15 @@ from tests.sil.bagfactory import (
     odometry_stream,
     string_stream,
     twist_stream,
-    typestore_of,
     write_bag,
 )
-from tests.sil.recordfactory import fly
+from tests.sil.recordfactory import fly, with_json_diagnostics
 from vcrl.core.cli import main
 from vcrl.core.frames import FrameTransform
 from vcrl.core.observation import observe
 from vcrl.hlm.outcomes import outcomes_from_dict
 from vcrl.runtime.bundle import load_bundle
-from vcrl.runtime.record import read_record
+from vcrl.runtime.record import read_record, record_typestore
 from vcrl.sil.assess import Poses
 from vcrl.sil.replay import ReplayError, prepare_replay, replay
 
@@ -249,13 +248,24 @@ def test_different_odometry_and_state_divergences_are_named(record: Path, bundle
     assert stale is not None and "in the record, fault in the replay" in stale.reason
 
 
+def test_a_record_with_json_diagnostics_replays_tick_for_tick(tmp_path: Path, record: Path, bundle) -> None:
+    """A record from before ticks were TickDiagnostics gives the replay the same ticks, and reproduces."""
+    legacy = with_json_diagnostics(record, tmp_path / "legacy")
+    initial = bundle.manifest.mission.task.initial
+    old, new = prepare_replay(legacy, initial), prepare_replay(record, initial)
+    assert old.ticks is not None and new.ticks is not None
+    np.testing.assert_array_equal(old.ticks.t, new.ticks.t)
+    assert dataclasses.replace(old.ticks, t=new.ticks.t) == new.ticks
+    assert replay(old, bundle).determinism.reproduced
+
+
 def _killed_copy(record: Path, killed: Path, chunk_every: int = 400) -> Path:
     """The record as a recorder killed mid-flight leaves it: MCAP chunks flushed so far, no footer, no metadata."""
     from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
     with Reader(record) as reader:
         messages = [(c.topic, c.msgtype, t, raw) for c, t, raw in reader.messages()]
-    store = typestore_of("ros2-mcap")
+    store = record_typestore()
     with Writer(killed, version=8, storage_plugin=StoragePlugin.MCAP) as writer:
         connections = {}
         for n, (topic, msgtype, stamp, raw) in enumerate(messages):
