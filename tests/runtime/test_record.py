@@ -94,6 +94,22 @@ def test_roundtrip_every_tick_exactly(tmp_path: Path, background: bool, n: int) 
     assert recover(path).already_complete
 
 
+def test_other_tools_read_the_ticks_from_the_definition_in_the_bag(tmp_path: Path) -> None:
+    """rosbags' AnyReader, like Foxglove or `ros2 bag`, knows no vcrl type: it reads the one the bag embeds."""
+    from rosbags.highlevel import AnyReader
+
+    path = tmp_path / "flight"
+    with FlightRecorder(path) as recorder:
+        _write_ticks(recorder, 120, np.zeros(8, dtype=np.float32))
+    with AnyReader([path]) as reader:
+        connection = next(c for c in reader.connections if c.topic == DIAGNOSTICS_TOPIC)
+        ticks = [reader.deserialize(raw, connection.msgtype) for _, _, raw in reader.messages([connection])]
+    assert connection.msgtype == "vcrl_msgs/msg/TickDiagnostics" and len(ticks) == 120
+    assert [t.tick for t in ticks] == list(range(120)) and ticks[5].subtask == "c0"
+    assert ticks[5].obs.tolist() == [5.0] * 8 and (ticks[5].command_v, ticks[5].command_omega) == (5 / 120, -5 / 120)
+    assert math.isnan(ticks[3].lateness) and ticks[4].lateness == 1e-5  # "none" is NaN on the wire
+
+
 def test_a_failed_batch_stops_the_record_and_counts_what_it_did_not_write(tmp_path: Path) -> None:
     class Unprintable:
         def __str__(self) -> str:
