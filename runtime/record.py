@@ -227,10 +227,17 @@ class FlightRecorder:
         self._put((_EVENTS, stamp_ns, payload))
 
     def diagnostics(self, stamp: float, tick: TickDiagnostics) -> None:
-        """One tick's diagnostics; `stamp` (s) becomes its bag time."""
+        """One tick's diagnostics; `stamp` (s) becomes its bag time.
+
+        The obs is copied now, as the float32 values the policy got (the record's type: a
+        float64 too large for float32 is written as infinity, as the policy would see it)."""
         obs = tick.obs
-        self._put((_DIAGNOSTICS, round((self.clock_offset + stamp) * 1e9),
-                   (tick, obs.tolist() if type(obs) is np.ndarray else obs, self._dropped)))
+        if obs is not None:
+            if type(obs) is not np.ndarray or obs.dtype != np.float32:
+                with np.errstate(over="ignore"):
+                    obs = np.asarray(obs, dtype=np.float32)
+            obs = obs.tolist()
+        self._put((_DIAGNOSTICS, round((self.clock_offset + stamp) * 1e9), (tick, obs, self._dropped)))
 
     # --- lifecycle -------------------------------------------------------------------------
 

@@ -110,6 +110,17 @@ def test_other_tools_read_the_ticks_from_the_definition_in_the_bag(tmp_path: Pat
     assert math.isnan(ticks[3].lateness) and ticks[4].lateness == 1e-5  # "none" is NaN on the wire
 
 
+def test_an_obs_is_recorded_as_the_float32_values_the_policy_got(tmp_path: Path) -> None:
+    path = tmp_path / "flight"
+    with FlightRecorder(path, background=False) as recorder:
+        recorder.diagnostics(T0, tick(0, obs=[1e300, 0.1, -1e-50, math.nan, 2.0, 3.0, 4.0, 5.0]))
+        recorder.diagnostics(T0 + 0.0125, tick(1, obs=np.full(8, 0.1)))  # float64 array
+    assert recorder.close().error is None
+    first, second = (d["obs"] for d in read_record(path).diagnostics)
+    assert repr(first) == repr([math.inf, float(np.float32(0.1)), -0.0, math.nan, 2.0, 3.0, 4.0, 5.0])
+    assert second == [float(np.float32(0.1))] * 8
+
+
 def test_a_failed_batch_stops_the_record_and_counts_what_it_did_not_write(tmp_path: Path) -> None:
     class Unprintable:
         def __str__(self) -> str:
@@ -237,6 +248,8 @@ def test_sigkill_mid_recording_then_recover(tmp_path: Path) -> None:
     finally:
         os.kill(child.pid, signal.SIGKILL)
         child.wait()
+        if child.stdout is not None:
+            child.stdout.close()
     assert child.returncode == -signal.SIGKILL and flushed >= 600
 
     assert not (path / "metadata.yaml").exists()
