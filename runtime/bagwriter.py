@@ -16,6 +16,7 @@ own `struct` layout of the same bytes): the writer only indexes them.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -243,13 +244,10 @@ class BagWriter:
     def _close_chunk(self) -> None:
         file = self._require_open()
         chunk = self._chunk
-        for channel, entries in chunk.index.items():  # times and counts, settled once per chunk
+        for entries in chunk.index.values():  # times settled once per chunk
             stamps = entries[0::2]
             chunk.start = min(chunk.start, min(stamps))
             chunk.end = max(chunk.end, max(stamps))
-            self.counts[channel] += len(stamps)
-        self.start = min(self.start, chunk.start)
-        self.end = max(self.end, chunk.end)
         data = b"".join(chunk.records)
         chunk_start = file.tell()
         file.write(_record(0x06, struct.pack("<QQQI", chunk.start, chunk.end, len(data), 0) + _string("")
@@ -264,6 +262,12 @@ class BagWriter:
             + b"".join(offsets) + struct.pack("<Q", file.tell() - chunk_end) + _string("")
             + struct.pack("<QQ", len(data), len(data))
         )
+        # Counted only once its bytes went to the file: a chunk whose write failed stays the one being
+        # built, which `abort` discards.
+        for channel, entries in chunk.index.items():
+            self.counts[channel] += len(entries) // 2
+        self.start = min(self.start, chunk.start)
+        self.end = max(self.end, chunk.end)
         self._chunk = _Chunk()
 
     def close(self) -> None:
@@ -313,11 +317,16 @@ class BagWriter:
         staged.write_text(_yaml(metadata), "utf-8")
         staged.replace(self.path / "metadata.yaml")
 
-    def abort(self) -> None:
-        """Close the file without summary, footer or metadata.yaml."""
+    def abort(self) -> int:
+        """Close the file without summary, footer or metadata.yaml; the messages of the chunk being
+        built (never written) are discarded, and their number returned."""
+        discarded = sum(len(entries) // 2 for entries in self._chunk.index.values())
+        self._chunk = _Chunk()
         if self._file is not None:
-            self._file.close()
-            self._file = None
+            file, self._file = self._file, None
+            with contextlib.suppress(OSError):  # a full disk fails the buffer's last flush too
+                file.close()
+        return discarded
 
     def _metadata(self) -> dict[str, object]:
         duration = max(0, self.end - self.start)

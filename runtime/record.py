@@ -127,8 +127,8 @@ def _jsonable(values: Mapping[str, object]) -> dict[str, object]:
     return payload
 
 
-_Queued = tuple[int, int, Any]
-"""A message waiting to be written: (channel id, bag time ns, payload)."""
+_Queued = tuple[int, int, bytes]
+"""A message waiting to be written: (channel id, bag time ns, its whole MCAP Message record)."""
 
 
 @dataclass(frozen=True)
@@ -174,6 +174,9 @@ class FlightRecorder:
         # A deque with a length check: appending is one atomic operation, no lock on the loop's path.
         self._queue: collections.deque[_Queued] = collections.deque()
         self._dropped = 0
+        """Dropped by the loop's calls (queue full, refused, after an error): changed by that thread only."""
+        self._lost = 0
+        """Dropped by the writer when it failed (what it held): changed by the writer only."""
         self._flushed = 0
         self._wake = threading.Event()
         self._closing = False
@@ -189,55 +192,93 @@ class FlightRecorder:
     @property
     def dropped(self) -> int:
         """Messages dropped so far."""
-        return self._dropped
+        return self._dropped + self._lost
 
     @property
     def flushed(self) -> int:
         """Messages durably on disk (in closed, fsynced chunks) so far."""
         return self._flushed
 
-    def _put(self, message: _Queued) -> None:
+    # Each call packs its message into its MCAP record at once (a few microseconds; the writer then
+    # only indexes and writes bytes). A message that cannot be packed (a value of the wrong type, a
+    # stamp that is not finite) is dropped and stops the record, as a write error does: the calls
+    # never raise into the loop.
+
+    def _put(self, channel: int, stamp: int, record: bytes) -> None:
         if not self._accepting:
             if not self._opened:
                 msg = f"{self.path}: the flight record is not open"
                 raise RuntimeError(msg)
-            if self.error is not None and not self._closing:
+            if not self._closing:
                 self._dropped += 1  # offered after a write error: counted, as the record's summary says
             return
         queue = self._queue
         if len(queue) >= self.queue_size:
             self._dropped += 1
             return
-        queue.append(message)
+        queue.append((channel, stamp, record))
         if not self.background and len(queue) >= _BATCH:
             self._write_now()
 
+    def _refuse(self, topic: str, exc: Exception) -> None:
+        """A message that could not be packed: dropped and counted; the record takes no more."""
+        if not self._opened:
+            msg = f"{self.path}: the flight record is not open"
+            raise RuntimeError(msg)
+        self._dropped += 1
+        if self._accepting:
+            self._accepting = False
+            self.error = f"a {topic} message could not be written: {type(exc).__name__}: {exc}"
+
     def odom(self, stamp: float, x: float, y: float, psi: float, v: float, omega: float) -> None:
         """A telemetry sample (site frame, psi CCW from east) received at `stamp` (s)."""
-        self._put((_ODOM, round((self.clock_offset + stamp) * 1e9), (x, y, psi, v, omega)))
+        try:
+            stamp_ns = round((self.clock_offset + stamp) * 1e9)
+            record = _odom_record(stamp_ns, x, y, psi, v, omega)
+        except _UNPACKABLE as exc:
+            self._refuse(ODOM_TOPIC, exc)
+            return
+        self._put(_ODOM, stamp_ns, record)
 
     def command(self, stamp: float, v: float, omega: float) -> None:
         """The command sent at `stamp` (s)."""
-        self._put((_CMD, round((self.clock_offset + stamp) * 1e9), (v, omega)))
+        try:
+            stamp_ns = round((self.clock_offset + stamp) * 1e9)
+            record = _twist_record(stamp_ns, v, omega)
+        except _UNPACKABLE as exc:
+            self._refuse(CMD_TOPIC, exc)
+            return
+        self._put(_CMD, stamp_ns, record)
 
     def event(self, stamp: float, event: Mapping[str, object]) -> None:
         """An event (fields as `EVENT_FIELDS`); `stamp` (s) becomes its bag time."""
-        payload = _jsonable(event)
-        payload["stamp"] = stamp_ns = _stamp_ns(self.clock_offset + stamp)
-        self._put((_EVENTS, stamp_ns, payload))
+        try:
+            payload = _jsonable(event)
+            payload["stamp"] = stamp_ns = _stamp_ns(self.clock_offset + stamp)
+            record = _string_record(_EVENTS, stamp_ns, payload)
+        except Exception as exc:  # whatever a value's __str__ raises
+            self._refuse(EVENTS_TOPIC, exc)
+            return
+        self._put(_EVENTS, stamp_ns, record)
 
     def diagnostics(self, stamp: float, tick: TickDiagnostics) -> None:
         """One tick's diagnostics; `stamp` (s) becomes its bag time.
 
-        The obs is copied now, as the float32 values the policy got (the record's type: a
-        float64 too large for float32 is written as infinity, as the policy would see it)."""
-        obs = tick.obs
-        if obs is not None:
-            if type(obs) is not np.ndarray or obs.dtype != np.float32:
-                with np.errstate(over="ignore"):
-                    obs = np.asarray(obs, dtype=np.float32)
-            obs = obs.tolist()
-        self._put((_DIAGNOSTICS, round((self.clock_offset + stamp) * 1e9), (tick, obs, self._dropped)))
+        The obs is written as the float32 values the policy got (the record's type: a float64
+        too large for float32 is written as infinity, as the policy would see it)."""
+        try:
+            stamp_ns = round((self.clock_offset + stamp) * 1e9)
+            obs = tick.obs
+            if obs is not None:
+                if type(obs) is not np.ndarray or obs.dtype != np.float32:
+                    with np.errstate(over="ignore"):
+                        obs = np.asarray(obs, dtype=np.float32)
+                obs = obs.tolist()
+            record = _tick_record(stamp_ns, tick, obs, self._dropped + self._lost)
+        except _UNPACKABLE as exc:
+            self._refuse(DIAGNOSTICS_TOPIC, exc)
+            return
+        self._put(_DIAGNOSTICS, stamp_ns, record)
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -272,7 +313,8 @@ class FlightRecorder:
         if self._summary is not None:
             if not self._closing:  # it failed before: what was offered since is counted as dropped
                 self._closing = True
-                self._summary = dataclasses.replace(self._summary, dropped=self._dropped)
+                self._dropped += self._discard_queue()  # appended while the writer thread failed
+                self._summary = dataclasses.replace(self._summary, dropped=self.dropped)
             return self._summary
         if self._state is None:
             msg = f"{self.path}: the flight record was never opened"
@@ -324,8 +366,7 @@ class FlightRecorder:
         self._queue.clear()
         done = sum(state.writer.written.values())
         try:
-            state.writer.write_many([(channel, stamp, _encode(channel, stamp, payload))
-                                     for channel, stamp, payload in batch])
+            state.writer.write_many(batch)
             state.pending += len(batch)
         except Exception as exc:  # as in the thread: the record stops, the caller goes on
             self._dropped += len(batch) - (sum(state.writer.written.values()) - done)  # what the batch did not write
@@ -340,42 +381,49 @@ class FlightRecorder:
     def _drain(self, state: _WriteState) -> None:
         write = state.writer.write
         while self._queue:
-            channel, stamp, payload = self._queue.popleft()
-            write(channel, stamp, _encode(channel, stamp, payload))
+            write(*self._queue.popleft())
             state.pending += 1
             # Hand the GIL back after each message: the 80 Hz loop waking up mid-burst
-            # then waits for one message's encoding (~20 us), not for the whole burst.
+            # then waits for one message's indexing, not for the whole burst.
             time.sleep(0)
 
     def _finish(self, state: _WriteState) -> None:
         writer = state.writer
         last = writer.last_stamp or time.time_ns()
         closing_event = {"stamp": last, "from": None, "to": None, "subtask": None, "reason": RECORD_CLOSED,
-                         "detail": {"dropped": self._dropped, "written": self._written(writer)}}
-        writer.write(_EVENTS, last, _encode(_EVENTS, last, closing_event))
+                         "detail": {"dropped": self.dropped, "written": self._written(writer)}}
+        writer.write(_EVENTS, last, _string_record(_EVENTS, last, closing_event))
         writer.close()
         self._flushed += state.pending + 1
         # A call racing close() (past the open check, appended after the last drain) is counted.
-        self._dropped += len(self._queue)
+        self._lost += len(self._queue)
         if self._directory != self.path:
             finish_single_file(self._directory, self.path)
-        self._summary = RecordSummary(self.path, self._written(writer), self._dropped, None)
+        self._summary = RecordSummary(self.path, self._written(writer), self.dropped, self.error)
 
     @staticmethod
     def _written(writer: BagWriter) -> dict[str, int]:
         written = writer.written
         return {topic: written[channel.id] for topic, channel in writer.channels.items()}
 
+    def _discard_queue(self) -> int:
+        """Empty the queue one message at a time (the loop may append meanwhile); how many were in it."""
+        queue, count = self._queue, 0
+        while queue:
+            queue.popleft()
+            count += 1
+        return count
+
     def _fail(self, state: _WriteState, exc: Exception) -> None:
         error = f"{type(exc).__name__}: {exc}"
+        self._accepting = False  # before `error`: a call that sees the error finds the record closed
         self.error = error
-        self._accepting = False
-        self._dropped += len(self._queue)
-        self._queue.clear()
+        dropped = self._discard_queue()
         with contextlib.suppress(Exception):
-            state.writer.abort()
+            dropped += state.writer.abort()  # what was taken but is not in the file
+        self._lost += dropped
         # The directory stays where it is: `recover` rebuilds it from its flushed chunks.
-        self._summary = RecordSummary(self._directory, self._written(state.writer), self._dropped, error)
+        self._summary = RecordSummary(self._directory, self._written(state.writer), self.dropped, error)
 
 
 _BATCH = 4096
@@ -442,43 +490,45 @@ def _tick_layout(state: str, subtask: str, observations: int) -> _TickLayout:
     return _TickLayout(struct.Struct(layout), *encoded)
 
 
-def _tick_data(payload: tuple[TickDiagnostics, Sequence[float] | None, int], stamp: int, channel: int) -> bytes:
-    tick, obs, dropped = payload
+def _tick_record(stamp: int, tick: TickDiagnostics, obs: Sequence[float] | None, dropped: int) -> bytes:
     obs = obs or ()
     layout = _tick_layout(tick.state, tick.subtask or "", len(obs))
     number, lateness, age, inference, odom = tick.tick, tick.lateness, tick.obs_age, tick.inference_us, tick.odom
     v, omega = tick.command
     return layout.record.pack(
-        0x05, layout.record.size - 9, channel, 0, stamp, stamp, _CDR_LE, -1 if number is None else number,
+        0x05, layout.record.size - 9, _DIAGNOSTICS, 0, stamp, stamp, _CDR_LE, -1 if number is None else number,
         _NAN if lateness is None else lateness, _NAN if age is None else age,
         _NAN if inference is None else inference, tick.send_us, len(layout.state) + 1, layout.state,
         len(layout.subtask) + 1, layout.subtask, len(obs), *obs, v, omega, -1 if odom is None else odom, dropped,
     )
 
 
-def _encode(channel: int, stamp: int, payload: Any) -> bytes:
-    """The MCAP Message record (header and CDR) of a queued message.
+# The CDR of each message is packed directly with `struct` (the layouts are fixed): a tenth of the
+# type store's generic serializer for Odometry (tests/runtime/test_record_encoding.py checks the
+# bytes equal its serialization).
 
-    The CDR is packed directly with `struct` (the layouts are fixed): a tenth of the type
-    store's generic serializer for Odometry (tests/runtime/test_record_encoding.py checks
-    the bytes equal its serialization).
-    """
-    if channel == _ODOM:
-        x, y, psi, v, omega = payload
-        sec, nanosec = divmod(stamp, 1_000_000_000)
-        half = psi / 2.0
-        return _ODOM_RECORD.pack(
-            0x05, 22 + _ODOM_LENGTH, channel, 0, stamp, stamp, _CDR_LE, sec, nanosec, _FRAMES,
-            x, y, 0.0, 0.0, 0.0, math.sin(half), math.cos(half), v, 0.0, 0.0, 0.0, 0.0, omega,
-        )
-    if channel == _CMD:
-        v, omega = payload
-        return _TWIST_RECORD.pack(0x05, 22 + 52, channel, 0, stamp, stamp, _CDR_LE, v, 0.0, 0.0, 0.0, 0.0, omega)
-    if channel == _DIAGNOSTICS:
-        return _tick_data(payload, stamp, channel)
+
+def _odom_record(stamp: int, x: float, y: float, psi: float, v: float, omega: float) -> bytes:
+    sec, nanosec = divmod(stamp, 1_000_000_000)
+    half = psi / 2.0
+    return _ODOM_RECORD.pack(
+        0x05, 22 + _ODOM_LENGTH, _ODOM, 0, stamp, stamp, _CDR_LE, sec, nanosec, _FRAMES,
+        x, y, 0.0, 0.0, 0.0, math.sin(half), math.cos(half), v, 0.0, 0.0, 0.0, 0.0, omega,
+    )
+
+
+def _twist_record(stamp: int, v: float, omega: float) -> bytes:
+    return _TWIST_RECORD.pack(0x05, 22 + 52, _CMD, 0, stamp, stamp, _CDR_LE, v, 0.0, 0.0, 0.0, 0.0, omega)
+
+
+def _string_record(channel: int, stamp: int, payload: Mapping[str, object]) -> bytes:
+    """A std_msgs/String of `payload` as JSON: the CDR header, the length with its NUL, the text, the NUL."""
     text = _JSON.encode(payload).encode("utf-8")
-    # std_msgs/String: the CDR header, then the string's length with its NUL, the text, the NUL.
     return _STRING_RECORD.pack(0x05, 22 + 9 + len(text), channel, 0, stamp, stamp, _CDR_LE, len(text) + 1) + text + b"\x00"
+
+
+_UNPACKABLE = (TypeError, ValueError, OverflowError, struct.error, UnicodeError)
+"""What packing a message raises on a value it cannot write (round() of NaN, a str for a float...)."""
 
 
 # --- reading -----------------------------------------------------------------------------------

@@ -121,35 +121,64 @@ def test_an_obs_is_recorded_as_the_float32_values_the_policy_got(tmp_path: Path)
     assert second == [float(np.float32(0.1))] * 8
 
 
-def test_a_failed_batch_stops_the_record_and_counts_what_it_did_not_write(tmp_path: Path) -> None:
+@pytest.mark.parametrize("background", [True, False])
+def test_a_value_that_cannot_be_written_stops_the_record_at_once(tmp_path: Path, background: bool) -> None:
+    """Refused at the call (never raised into the loop); what came before is written and the bag closed."""
     class Unprintable:
         def __str__(self) -> str:
             raise RuntimeError("no text")
 
-    recorder = FlightRecorder(tmp_path / "flight", background=False).open()
+    recorder = FlightRecorder(tmp_path / "flight", background=background).open()
     for i in range(10):
         recorder.command(T0 + i / 80.0, 0.5, 0.0)
     recorder.event(T0 + 0.2, {"reason": "tick10", "value": Unprintable()})
+    assert recorder.error is not None and "/vcrl/events" in recorder.error and "no text" in recorder.error
     recorder.command(T0 + 0.3, 0.5, 0.0)
+    recorder.odom(math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)  # refused too (a stamp that is no time): counted
     summary = recorder.close()
-    assert summary.error is not None and "no text" in summary.error
-    assert sum(summary.written.values()) + summary.dropped == 12  # every message offered is accounted for
+    assert summary.error == recorder.error and summary.dropped == 3
+    assert summary.written[CMD_TOPIC] == 10  # every message offered is accounted for
+    record = read_record(tmp_path / "flight")
+    assert len(record.commands) == 10 and record.dropped == 3
+
+
+@pytest.mark.parametrize("stamp", [math.nan, math.inf])
+def test_a_stamp_that_is_no_time_is_refused_not_raised(tmp_path: Path, stamp: float) -> None:
+    for call in ("odom", "command", "event", "diagnostics"):
+        recorder = FlightRecorder(tmp_path / f"{call}-{stamp}", background=False).open()
+        args = {"odom": (0.0,) * 5, "command": (0.0, 0.0), "event": ({"reason": "x"},), "diagnostics": (tick(0),)}[call]
+        getattr(recorder, call)(stamp, *args)
+        summary = recorder.close()
+        assert summary.dropped == 1 and summary.error is not None and "could not be written" in summary.error
+
+
+@pytest.mark.parametrize("background", [True, False])
+def test_a_write_error_stops_the_record_and_counts_what_it_did_not_write(tmp_path: Path, background: bool) -> None:
+    """The disk fills mid-flight (the bag's file descriptor now points at /dev/full: ENOSPC on every write)."""
+    recorder = FlightRecorder(tmp_path / "flight", background=background, flush_interval=0.01).open()
+    state = recorder._state
+    assert state is not None and state.writer._file is not None
+    full = os.open("/dev/full", os.O_WRONLY)
+    try:
+        os.dup2(full, state.writer._file.fileno())
+    finally:
+        os.close(full)
+    offered = 0
+    deadline = time.monotonic() + 30.0
+    while recorder.error is None and time.monotonic() < deadline:
+        for _ in range(100):  # ~45 kB a burst: a chunk closes (and fails) within a few dozen of them
+            recorder.odom(T0 + offered / 80.0, 1.0, 2.0, 0.0, 1.0, 0.0)
+            offered += 1
+        time.sleep(0.001)
+    assert recorder.error is not None and "No space left on device" in recorder.error
+    for _ in range(50):
+        recorder.command(T0, 0.0, 0.0)
+        offered += 1
+    summary = recorder.close()
+    assert summary.error == recorder.error
+    assert sum(summary.written.values()) + summary.dropped == offered
+    assert summary.dropped >= 50
     assert summary.path == tmp_path / "flight"  # left in place for recover()
-
-
-def test_what_is_offered_after_a_write_error_is_counted_as_dropped(tmp_path: Path) -> None:
-    class Unprintable:
-        def __str__(self) -> str:
-            raise RuntimeError("no text")
-
-    recorder = FlightRecorder(tmp_path / "flight", background=False).open()
-    for i in range(3000):  # the first batch (4,096 messages) holds the bad value and fails mid-flight
-        recorder.command(T0 + i / 80.0, 0.5, 0.0)
-        recorder.event(T0 + i / 80.0, {"reason": "tick", "value": Unprintable() if i == 5 else None})
-    assert recorder.error is not None and "no text" in recorder.error
-    summary = recorder.close()
-    assert sum(summary.written.values()) + summary.dropped == 6000
-    assert summary.dropped >= 6000 - 4096
 
 
 def test_a_record_named_x_mcap_is_one_mcap_file(tmp_path: Path) -> None:

@@ -25,7 +25,10 @@ from vcrl.runtime.record import (
     TOPICS,
     TWIST_TYPE,
     FlightRecorder,
-    _encode,
+    _odom_record,
+    _string_record,
+    _tick_record,
+    _twist_record,
     decode_tick,
     record_typestore,
 )
@@ -58,9 +61,8 @@ def _odometry_quaternion(stamp: int, x: float, y: float, qz: float, qw: float, v
     return bytes(STORE.serialize_cdr(msg, ODOM_TYPE))
 
 
-def _data(channel: int, stamp: int, payload: object) -> bytes:
+def _data(channel: int, stamp: int, record: bytes) -> bytes:
     """The CDR of a queued message: its whole MCAP record, checked and stripped of the record header."""
-    record = _encode(channel, stamp, payload)
     opcode, length, cid, sequence, log_time, publish_time = MESSAGE_HEADER.unpack_from(record)
     assert (opcode, length, cid, sequence, log_time, publish_time) == (0x05, len(record) - 9, channel, 0, stamp, stamp)
     return record[MESSAGE_HEADER.size:]
@@ -73,13 +75,15 @@ def _data(channel: int, stamp: int, payload: object) -> bytes:
 )
 def test_odometry_and_twist_bytes_equal_the_type_store(values: tuple[int, float, float, float, float, float]) -> None:
     stamp, x, y, psi, v, omega = values
-    assert _data(CHANNELS[ODOM_TOPIC], stamp, (x, y, psi, v, omega)) == _odometry(stamp, x, y, psi, v, omega)
-    assert _data(CHANNELS[CMD_TOPIC], stamp, (v, omega)) == bytes(STORE.serialize_cdr(_twist(v, omega), TWIST_TYPE))
+    odometry = _odom_record(stamp, x, y, psi, v, omega)
+    assert _data(CHANNELS[ODOM_TOPIC], stamp, odometry) == _odometry(stamp, x, y, psi, v, omega)
+    twist = _twist_record(stamp, v, omega)
+    assert _data(CHANNELS[CMD_TOPIC], stamp, twist) == bytes(STORE.serialize_cdr(_twist(v, omega), TWIST_TYPE))
 
 
 def test_string_bytes_equal_the_type_store() -> None:
     payload = {"state": "executing", "subtask": "c0", "detail": "héllo ✓", "x": math.nan, "stamp": 42}
-    data = _data(CHANNELS[EVENTS_TOPIC], 42, payload)
+    data = _data(CHANNELS[EVENTS_TOPIC], 42, _string_record(CHANNELS[EVENTS_TOPIC], 42, payload))
     text = STORE.deserialize_cdr(data, STRING_TYPE).data
     assert data == bytes(STORE.serialize_cdr(T[STRING_TYPE](data=text), STRING_TYPE))
     assert '"detail":"h\\u00e9llo \\u2713"' in text and '"stamp":42' in text
@@ -114,7 +118,7 @@ TICKS = [
 @pytest.mark.parametrize("tick", TICKS)
 def test_tick_bytes_equal_the_type_store_and_read_back(tick: TickDiagnostics) -> None:
     obs = None if tick.obs is None else [float(o) for o in np.asarray(tick.obs, dtype=np.float32)]
-    data = _data(CHANNELS[DIAGNOSTICS_TOPIC], 42, (tick, obs, 17))
+    data = _data(CHANNELS[DIAGNOSTICS_TOPIC], 42, _tick_record(42, tick, obs, 17))
     assert data == _tick_message(tick, 17)
     values = decode_tick(data)
     expected = {**tick._asdict(), "subtask": tick.subtask or None, "obs": obs or None, "command": list(tick.command),
