@@ -38,8 +38,10 @@ a reused buffer cannot change what gets written). Non-finite floats are kept, as
 the tokens NaN / Infinity / -Infinity (Python's `json` reads them back): the value
 that caused a fault is exactly what a record must show.
 
-Never blocking the loop: the calls append to a bounded queue and return; when
-the queue is full the newest message is dropped and counted. The writer thread
+Never blocking the loop: each call packs its message (a few microseconds),
+appends it to a bounded queue and returns; when the queue is full the newest
+message is dropped and counted, and a value that cannot be packed is dropped,
+counted and stops the record (`error`), never raising into the loop. The writer thread
 closes an MCAP chunk and flushes it to disk (fsync) every `flush_interval`
 seconds. A killed process therefore leaves a valid MCAP prefix (everything up to
 the last flushed chunk) but no footer and no `metadata.yaml`; `recover(path)`
