@@ -381,12 +381,19 @@ class FlightRecorder:
                 self._fail(state, exc)
 
     def _drain(self, state: _WriteState) -> None:
-        write = state.writer.write
-        while self._queue:
-            write(*self._queue.popleft())
-            state.pending += 1
-            # Hand the GIL back after each message: the 80 Hz loop waking up mid-burst
-            # then waits for one message's indexing, not for the whole burst.
+        queue, write_many = self._queue, state.writer.write_many
+        while queue:
+            # What is queued now, taken one message at a time (the loop may append meanwhile), in
+            # bursts of at most _BURST: indexing a message takes about a microsecond, so the loop,
+            # waking mid-burst, waits for the GIL no longer than a fraction of a millisecond.
+            burst = [queue.popleft() for _ in range(min(len(queue), _BURST))]
+            done = sum(state.writer.written.values())
+            try:
+                write_many(burst)
+            except Exception:
+                self._lost += len(burst) - (sum(state.writer.written.values()) - done)  # never taken
+                raise
+            state.pending += len(burst)
             time.sleep(0)
 
     def _finish(self, state: _WriteState) -> None:
@@ -428,6 +435,8 @@ class FlightRecorder:
         self._summary = RecordSummary(self._directory, self._written(state.writer), self.dropped, error)
 
 
+_BURST = 256
+"""Messages the writer thread indexes before it hands the GIL back."""
 _BATCH = 4096
 """Messages queued before a recorder without a writer thread writes them (bounds its memory)."""
 
