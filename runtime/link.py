@@ -29,9 +29,12 @@ only place that knows MAVLink's frames (frames and units: docs/design.md):
   with MAV_CMD_REQUEST_MESSAGE; no telemetry is produced until it is known).
 - It arms or changes mode only when `request_arm` / `request_mode` are called.
 - Lockstep SIL (`vcrl run --clock vehicle`): the vehicle's TIMESYNC requests (tc1 = 0,
-  ts1 = its time in ns) are the clock's beacons (`on_time`, `beacon`); `tick_done`
-  answers the newest one (tc1 = our time, ts1 echoed) once the tick it allowed is done,
-  and a request already answered is answered again at once (the answer was lost).
+  ts1 = its time in ns) are the clock's beacons (`on_time`, `beacon`). The tick a beacon
+  allowed is answered by its command, stamped with the beacon's time
+  (`telemetry.lockstep_boot_ms`): the vehicle steps on at that datagram and takes whatever
+  the tick sends after it in its next period. A tick that sent no such command is answered
+  by `tick_done` (tc1 = our time, ts1 echoed) once it is done, and a request already
+  answered is answered again at once (the answer was lost).
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ from vcrl.core.frames import (
 )
 from vcrl.core.regions import wrap_angle
 from vcrl.runtime.signing import SignatureCheck, SigningState
-from vcrl.runtime.telemetry import Clock, Telemetry, VehicleStatus
+from vcrl.runtime.telemetry import Clock, Telemetry, VehicleStatus, lockstep_boot_ms
 from vcrl.runtime.transport import Transport, open_transport, parse_url
 from vcrl.runtime.wire import (
     HEADER_LEN,
@@ -719,7 +722,8 @@ class MavlinkLink:
         return None if self._beacon_ns is None else self._beacon_ns * 1e-9
 
     def tick_done(self) -> None:
-        """Answer the newest beacon (once): every tick due by it is done and sent."""
+        """Answer the newest beacon (once): every tick due by it is done and sent. A command stamped
+        with the beacon's time was its answer already (`_send_target`): nothing more is sent."""
         ns = self._beacon_ns
         if ns is None or (self._answered_ns is not None and ns <= self._answered_ns):
             return
@@ -896,12 +900,17 @@ class MavlinkLink:
 
     def _send_target(self, frame: int, mask: int, vx: float, vy: float, yaw_rate: float) -> None:
         self.counters.commands += 1
+        boot_ms = self._boot_ms()
         payload = _TARGET_STRUCT.pack(
-            self._boot_ms(), 0.0, 0.0, 0.0, vx, vy, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate, mask,
+            boot_ms, 0.0, 0.0, 0.0, vx, vy, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate, mask,
             self.config.system_id, self.config.autopilot_component, frame,
         )
         self._seq = (self._seq + 1) & 0xFF
         self._write(frame_bytes(_TARGET, payload, self._seq, self.config.system_id, COMPANION_COMPONENT, self.signing))
+        ns = self._beacon_ns
+        if (self.on_time is not None and ns is not None and (self._answered_ns is None or ns > self._answered_ns)
+                and boot_ms == lockstep_boot_ms(ns)):
+            self._answered_ns = ns  # lockstep: this command is the beacon's answer (no TIMESYNC for it)
 
     # -- reporting --------------------------------------------------------------------------
 

@@ -92,6 +92,18 @@ class MonotonicClock:
         return time.monotonic() + self._offset
 
 
+def lockstep_boot_ms(beacon_ns: int) -> int:
+    """The time_boot_ms a lockstep daemon's command carries in the tick of the beacon at `beacon_ns`.
+
+    The daemon's MAVLink boot time is its clock since the link opened, and in lockstep that clock is
+    the beacon's time and started at 0, so the command is stamped `int(ns * 1e-9 * 1e3)` (the same
+    float steps as `MavlinkLink`'s own stamp, hence not simply ns // 10**6). A command so stamped
+    is that tick's "done" (`MavlinkLink.tick_done`, `sil.vehicle`); beacons must be more than 2 ms
+    apart (a control rate under 500 Hz) for the stamps of two ticks to differ.
+    """
+    return int(beacon_ns * 1e-9 * 1e3) & 0xFFFFFFFF
+
+
 class VehicleClock:
     """Simulated time as the vehicle reports it over the link (lockstep SIL, `vcrl run --clock vehicle`).
 

@@ -18,9 +18,12 @@ closed-loop runs with the daemon use speedup 1, and a starved process is a real 
 Lockstep (`lockstep_hz`, the daemon's control rate, with `vcrl run --clock vehicle`):
 the vehicle's time reaches the daemon over the same UDP socket as a MAVLink TIMESYNC
 request (tc1 = 0, ts1 = vehicle time in ns) at every control period, and the vehicle
-steps no further until the daemon's answer (TIMESYNC, ts1 echoed), which the daemon
-sends once the tick of that period and everything it sent are done. It does not step
-before the peer is heard at all. A beacon unanswered for `LOCKSTEP_RETRY` wall seconds
+steps no further until the daemon's answer: the tick's command, stamped with the beacon's
+time (`runtime.telemetry.lockstep_boot_ms`), or a TIMESYNC echoing ts1, which the daemon
+sends once a tick that commanded nothing is done. The datagrams that come after the answer
+(the rest of that tick's output) are held and handled with the next period's, so the same
+datagrams land in the same period run after run, however the two processes are scheduled.
+It does not step before the peer is heard at all. A beacon unanswered for `LOCKSTEP_RETRY` wall seconds
 is sent again (the daemon answers a repeat at once); after `lockstep_timeout` s the
 vehicle treats the daemon as gone and runs on without waiting (counted, and it locks
 again at the next answer). The clock messages are exempt from the link impairments,
@@ -50,6 +53,7 @@ from typing import Any
 from vcrl.core.jsonio import json_safe
 from vcrl.core.mission import MissionFile, Pose
 from vcrl.runtime import wire
+from vcrl.runtime.telemetry import lockstep_boot_ms
 from vcrl.sil.autopilot import PERSONALITIES, Autopilot, MotionCommand, geodesy_for
 from vcrl.sil.drive import DriveLimits, SkidSteerDrive
 from vcrl.sil.errors import SilError
@@ -69,6 +73,8 @@ LOCKSTEP_TIMEOUT = 5.0
 PEER_TIMEOUT = 120.0
 """Wall seconds a lockstep vehicle waits for its peer's first datagram before it runs without."""
 TIMESYNC_ID = 111
+TARGET_ID = 84
+"""SET_POSITION_TARGET_LOCAL_NED: the daemon's command, whose time_boot_ms answers a lockstep beacon."""
 
 
 @dataclass(frozen=True)
@@ -239,6 +245,8 @@ class Vehicle:
         self._locked = config.lockstep_hz is not None
         """Waiting for answers (False once the daemon counts as gone, until it answers again)."""
         self._inbox: list[tuple[bytes, tuple[str, int]]] = []
+        self._held: list[tuple[bytes, tuple[str, int]]] = []
+        """Datagrams that came after a beacon's answer: the next period's input."""
         self._pause: tuple[float | None, str | None] | None = None
         self.paused = False
         """Held still by a control `pause` until `resume`."""
@@ -385,8 +393,7 @@ class Vehicle:
         if self._pause is not None:
             self._hold(t)
         beacon = self._steps_per_tick is not None and self.world.steps % self._steps_per_tick == 0
-        if beacon:
-            self._lockstep(t)
+        answered = beacon and self._lockstep(t)
         wall = time.time()
         if self._control is not None and (beacon or not self._locked):
             # Before the fault board: a fault asked for now starts in this very step. Locked, the
@@ -398,9 +405,12 @@ class Vehicle:
         cut = self.faults.link_cut(t)
         extra_loss = self.faults.extra_loss(t)
         inbox, self._inbox = self._inbox, []
-        if beacon or not self._locked:
-            # Locked, the daemon sends only inside its tick, which ends with the answer that
-            # _lockstep waited for: between beacons the socket has nothing to read.
+        if not self._locked and self._held:
+            inbox[:0], self._held = self._held, []
+        if not answered and (beacon or not self._locked):
+            # Answered, this period's input is what came up to the answer (what follows is the next
+            # period's); locked, the daemon sends only in reply to the vehicle: between beacons the
+            # socket holds nothing of this period.
             inbox += self._receive_link()
         for datagram, address in inbox:
             if cut:
@@ -462,17 +472,22 @@ class Vehicle:
         self.world.set_wheel_speeds(wheels.left, wheels.right)
 
     # -- lockstep ------------------------------------------------------------------------
-    def _lockstep(self, t: float) -> None:
-        """Send the time beacon of this control period and wait for the daemon's answer (bounded)."""
+    def _lockstep(self, t: float) -> bool:
+        """Send the time beacon of this control period and wait for the daemon's answer (bounded);
+        True when it came while locked (the period's input is then complete in the inbox)."""
         if self._peer is None or self.lockstep.released:
-            return
+            return False
         ns = self.world.steps * 1_000_000_000 // round(self.config.physics_hz)
         beacon = self.autopilot.timesync_request(ns)
         self.lockstep.beacons += 1
         self._send_clock(beacon)
+        self._inbox.extend(self._held)  # the rest of the last answered tick: sent before this beacon's answer
+        self._held = []
         if not self._locked:
+            before = self.lockstep.answered
             self._inbox.extend(self._receive_link(ns))
-            return
+            return self._locked and self.lockstep.answered > before  # locked again by this very answer
+        answered = False
         began = time.monotonic()
         resend = began + LOCKSTEP_RETRY
         give_up = began + self.config.lockstep_timeout
@@ -499,8 +514,10 @@ class Vehicle:
                 before = self.lockstep.answered
                 self._inbox.extend(self._receive_link(ns))
                 if self.lockstep.answered > before:
+                    answered = self._locked
                     break
         self.lockstep.wait += time.monotonic() - began
+        return answered
 
     def _hold(self, t: float) -> None:
         """Stand still at the pause's moment, answering the control socket, until resumed."""
@@ -527,35 +544,50 @@ class Vehicle:
             self._sock.sendto(datagram, self._peer)
 
     def _receive_link(self, beacon_ns: int | None = None) -> list[tuple[bytes, tuple[str, int]]]:
-        """The MAVLink socket's datagrams, less the daemon's TIMESYNC answers (clock traffic): an
-        answer to `beacon_ns` counts, and any answer locks a vehicle that had given up again."""
+        """The MAVLink socket's datagrams, less the daemon's TIMESYNC answers (clock traffic).
+
+        Waiting on the beacon `beacon_ns`, its answer counts: a TIMESYNC echoing it, or a command
+        stamped with its time (kept: it is also the tick's command). Locked, what came after the
+        answer is held for the next period. Any answer or command locks a vehicle that had given
+        up again (the daemon is there).
+        """
         out = []
-        for datagram, address in self._receive(self._sock):
-            echoed = self._timesync_answer(datagram)
-            if echoed is None:
+        received = self._receive(self._sock)
+        for index, (datagram, address) in enumerate(received):
+            mark = self._clock_mark(datagram)
+            if mark is None or not mark[0]:  # not a TIMESYNC answer: input for the autopilot
                 if self.config.endpoint.listen and self._peer is None:
                     self._peer = address
                 out.append((datagram, address))
+            if mark is None:
                 continue
             if not self._locked and not self.lockstep.released:
                 self._locked = True
                 self._event(event="lockstep_regained", t=self.world.time)
-            if echoed == beacon_ns:
+            is_answer, value = mark
+            if beacon_ns is not None and value == (beacon_ns if is_answer else lockstep_boot_ms(beacon_ns)):
                 self.lockstep.answered += 1
+                if self._locked:
+                    self._held.extend(received[index + 1:])
+                    break
         return out
 
-    def _timesync_answer(self, datagram: bytes) -> int | None:
-        """ts1 of a TIMESYNC answer (tc1 != 0) in this datagram, else None (a cheap header check first)."""
-        if self.config.lockstep_hz is None:
+    def _clock_mark(self, datagram: bytes) -> tuple[bool, int] | None:
+        """(True, ts1) for a TIMESYNC answer (tc1 != 0), (False, time_boot_ms) for a command, None for
+        any other datagram or outside lockstep (a cheap header check first)."""
+        if self.config.lockstep_hz is None or len(datagram) < 10 or datagram[0] != 0xFD:
+            return None
+        msg_id = datagram[7] | datagram[8] << 8 | datagram[9] << 16
+        if msg_id != TIMESYNC_ID and msg_id != TARGET_ID:
             return None
         # The daemon speaks MAVLink 2 (runtime.wire, which parses each datagram on its own, so hostile
         # bytes leave nothing behind for the next).
-        if len(datagram) < 10 or datagram[0] != 0xFD or datagram[7] | datagram[8] << 8 | datagram[9] << 16 != TIMESYNC_ID:
-            return None
         for frame in wire.parse(datagram).frames:
+            if frame.msg_id == TARGET_ID:
+                return False, int.from_bytes(frame.payload[:4], "little")  # time_boot_ms, the first field
             msg = wire.decode(frame)
             if isinstance(msg, wire.Timesync) and msg.tc1 != 0:
-                return int(msg.ts1)
+                return True, int(msg.ts1)
         return None
 
     def await_peer(self, should_stop: Callable[[], bool] = lambda: False) -> bool:

@@ -24,8 +24,9 @@ autopilot, and every time here is `time.monotonic()`. Lockstep (`lockstep_hz`, t
 daemon's control rate, with `vcrl run --clock vehicle`): the peer's time is simulated,
 0 at the start, and moves one control period per answered time beacon, as the SIL
 vehicle's does (sil/vehicle.py): at each period it sends a TIMESYNC request (tc1 = 0,
-ts1 = its time in ns) and steps no further until the daemon answers (ts1 echoed),
-which the daemon does once the tick that beacon allowed is done. An unanswered beacon
+ts1 = its time in ns) and steps no further until the daemon answers: with the tick's
+command, stamped with the beacon's time (`runtime.telemetry.lockstep_boot_ms`), or with a
+TIMESYNC (ts1 echoed) once a tick that commanded nothing is done. An unanswered beacon
 is sent again every `LOCKSTEP_RETRY` wall seconds; until the first answer the peer
 waits up to `peer_timeout` wall seconds (the daemon may still be starting), then up to
 `lockstep_timeout` per beacon, and after that runs on at wall speed (a dead daemon
@@ -50,6 +51,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 import vcrl.runtime.link  # noqa: F401  (makes sure pymavlink is on MAVLink 2 whatever imported it first)
+from vcrl.runtime.telemetry import lockstep_boot_ms
 
 mavlink: Any = mavutil.mavlink
 
@@ -197,6 +199,8 @@ class AutopilotPeer:
         self._sim = 0.0
         """Simulated time (s), lockstep only."""
         self._answered_ns = -1
+        self._beacon_ns = -1
+        """The newest beacon sent (ns)."""
         self._locked = True
         self._scheduled: list[_Scheduled] = []
         self._last = self.now()
@@ -315,6 +319,10 @@ class AutopilotPeer:
             self._answered_ns = max(self._answered_ns, int(msg.ts1))
             self._locked = True
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            if (self.lockstep_hz is not None and self._beacon_ns >= 0
+                    and msg.time_boot_ms == lockstep_boot_ms(self._beacon_ns)):
+                self._answered_ns = max(self._answered_ns, self._beacon_ns)  # the tick's command answers its beacon
+                self._locked = True
             accel_ignored = msg.type_mask & 0b111000000 == 0b111000000
             applied = (
                 self.mode == GUIDED and self.armed and msg.coordinate_frame == mavlink.MAV_FRAME_BODY_NED and accel_ignored
@@ -432,13 +440,15 @@ class AutopilotPeer:
     def _send_beacon(self, ns: int) -> None:
         # Listening and not yet contacted, pymavlink has nowhere to send it: the resend will reach it.
         with self.lock:
+            self._beacon_ns = ns
             self.conn.mav.timesync_send(0, ns)
 
     def when(self, condition: Callable[[], bool], action: Callable[[], object], *, after: float = 0.0) -> None:
         """Run `action` in the peer's thread `after` s (peer time) after `condition()` first holds.
 
-        Both are checked at period boundaries in lockstep, when the daemon has finished the ticks
-        due by then and waits for the next beacon, so `condition` may read the daemon's state."""
+        Both are checked at period boundaries in lockstep, once the daemon has sent the command of
+        the ticks due by then, so `condition` may read the daemon's mission state (stepped before the
+        command is sent)."""
         with self.lock:
             self._scheduled.append(_Scheduled(condition, after, action))
 
