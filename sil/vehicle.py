@@ -246,6 +246,10 @@ class Vehicle:
         """Waiting for answers (False once the daemon counts as gone, until it answers again)."""
         self._inbox: list[tuple[bytes, tuple[str, int]]] = []
         self._held: list[tuple[bytes, tuple[str, int]]] = []
+        self._outbox: list[bytes] = []
+        """Locked, a period's telemetry goes out just before the next beacon, each frame its own datagram:
+        the daemon's clock stands still until that beacon, so it stamps them as it would have on the
+        way, and it wakes once a period instead of once a datagram."""
         """Datagrams that came after a beacon's answer: the next period's input."""
         self._pause: tuple[float | None, str | None] | None = None
         self.paused = False
@@ -441,14 +445,15 @@ class Vehicle:
                 self.to_runtime.lost += 1
             else:
                 self.to_runtime.push(datagram, t, extra_loss)
+        if self._outbox and not self._locked:
+            self._flush()
         for datagram in self.to_runtime.due(t):
             if self._peer is None:
                 self.to_runtime.lost += 1  # nobody to send to yet (listening, no peer heard)
-                continue
-            try:
-                self._sock.sendto(datagram, self._peer)
-            except OSError:
-                self.to_runtime.lost += 1
+            elif self._locked:
+                self._outbox.append(datagram)
+            else:
+                self._send(datagram)
         self._watch_world(t, truth)
         if logging:
             assert truth is not None
@@ -480,6 +485,7 @@ class Vehicle:
         ns = self.world.steps * 1_000_000_000 // round(self.config.physics_hz)
         beacon = self.autopilot.timesync_request(ns)
         self.lockstep.beacons += 1
+        self._flush()
         self._send_clock(beacon)
         self._inbox.extend(self._held)  # the rest of the last answered tick: sent before this beacon's answer
         self._held = []
@@ -537,6 +543,19 @@ class Vehicle:
                     self._control_request(request, address, t)
         self._pause = None
         self.paused = False
+
+    def _send(self, datagram: bytes) -> None:
+        assert self._peer is not None
+        try:
+            self._sock.sendto(datagram, self._peer)
+        except OSError:
+            self.to_runtime.lost += 1
+
+    def _flush(self) -> None:
+        """Send the telemetry held back while locked, in order."""
+        for datagram in self._outbox:
+            self._send(datagram)
+        self._outbox.clear()
 
     def _send_clock(self, datagram: bytes) -> None:
         assert self._peer is not None
@@ -766,6 +785,7 @@ class Vehicle:
                 if lag > MAX_LAG:
                     self.timing.slips += 1
                     deadline = finished
+        self._flush()
         summary = self.summary()
         self._log("summary", **summary)
         return summary

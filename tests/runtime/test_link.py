@@ -411,6 +411,47 @@ def test_timesync_requests_are_the_lockstep_clock_and_each_is_answered_after_its
     link.close()
 
 
+def test_a_lockstep_command_stamped_with_its_beacon_is_the_answer_and_a_tick_without_one_is_answered(
+        peer: AutopilotPeer) -> None:
+    from vcrl.runtime.telemetry import VehicleClock, lockstep_boot_ms
+
+    clock = VehicleClock()
+    link = MavlinkLink(LinkConfig(url=peer.url), clock)
+    link.on_time = clock.observe
+    link.open()
+    recv(peer, "HEARTBEAT")
+    peer.conn.mav.timesync_send(0, 1_262_500_000)
+    wait_until(lambda: link.beacon() is not None, link)
+    link.send(clock.now(), 0.5, 0.0)
+    command = recv(peer, "SET_POSITION_TARGET_LOCAL_NED")
+    assert command.time_boot_ms == lockstep_boot_ms(1_262_500_000) == 1262
+    link.tick_done()
+    assert peer.conn.recv_match(type="TIMESYNC", blocking=True, timeout=0.2) is None, "the command was the answer"
+    peer.conn.mav.timesync_send(0, 1_262_500_000)  # the vehicle lost it and asks again
+    wait_until(lambda: link.counters.per_type.get("TIMESYNC") == 2, link)
+    assert recv(peer, "TIMESYNC").ts1 == 1_262_500_000, "a repeat is answered at once"
+    peer.conn.mav.timesync_send(0, 1_275_000_000)
+    wait_until(lambda: link.beacon() == pytest.approx(1.275), link)
+    link.tick_done()  # a tick that commanded nothing
+    assert recv(peer, "TIMESYNC").ts1 == 1_275_000_000
+    link.close()
+
+
+def test_lockstep_boot_ms_is_the_stamp_of_a_command_sent_at_the_beacons_time() -> None:
+    """The vehicle reads the tick's answer from the command's time_boot_ms: the helper must give the
+    link's own stamp (its clock since open, at the beacon's time) for every control rate's beacons."""
+    from vcrl.runtime.telemetry import VehicleClock, lockstep_boot_ms
+
+    for hz in (80, 50, 60, 100, 240):
+        clock = VehicleClock()
+        link = MavlinkLink(LinkConfig(url="udpout:127.0.0.1:9"), clock)
+        for k in range(0, 200_000, 37):
+            ns = k * 1_000_000_000 // hz
+            clock.observe(ns * 1e-9)
+            assert link._boot_ms() == lockstep_boot_ms(ns), (hz, k)
+    assert lockstep_boot_ms(2**32 * 1_000_000 + 5_000_000) == 5, "wraps like time_boot_ms"
+
+
 def test_an_answer_at_time_zero_is_not_mistaken_for_a_request(peer: AutopilotPeer) -> None:
     from vcrl.runtime.telemetry import VehicleClock
 

@@ -88,6 +88,39 @@ def test_an_unanswered_beacon_is_sent_again_and_a_silent_daemon_is_given_up_on(s
     assert "lockstep_lost" in events and "lockstep_regained" in events
 
 
+def _command(peer: Companion, stamp_ms: int) -> None:
+    peer.send(peer.mav.set_position_target_local_ned_encode(
+        stamp_ms, 1, 1, 8, 1511, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # vx and yaw_rate, body frame
+
+
+@pytest.mark.timeout(60)
+def test_a_command_stamped_with_the_beacons_time_answers_it_and_what_follows_waits_a_period(start_vehicle,
+                                                                                           manual) -> None:
+    from vcrl.runtime.telemetry import lockstep_boot_ms
+
+    vehicle: VehicleProcess = start_vehicle("--lockstep-hz", "80", "--speedup", "max", "--lockstep-timeout", "30")
+    peer = manual(vehicle)
+    for k in range(8):
+        ns = k * PERIOD_NS
+        peer.wait_for("TIMESYNC", lambda m, ns=ns: m.tc1 == 0 and m.ts1 == ns)
+        if k == 3:
+            _command(peer, 999_000)  # not stamped with the beacon's time: no answer
+            time.sleep(0.3)
+            assert vehicle.status()["t"] == pytest.approx(ns / 1e9), "held: only the tick's own command answers"
+        _command(peer, lockstep_boot_ms(ns))
+        if k == 5:
+            _command(peer, 555_000)  # the same tick's output after its answer
+    peer.wait_for("TIMESYNC", lambda m: m.tc1 == 0 and m.ts1 == 8 * PERIOD_NS)
+    time.sleep(0.3)
+    assert vehicle.status()["t"] == pytest.approx(8 * PERIOD_NS / 1e9), "one period per answering command"
+    summary = vehicle.stop()
+    assert summary["lockstep"]["answered"] == 8 and summary["lockstep"]["timeouts"] == 0
+    arrived = {r["stamp_ms"]: r["t"] for r in vehicle.records("command")}
+    assert arrived[lockstep_boot_ms(5 * PERIOD_NS)] == pytest.approx(5 * PERIOD_NS / 1e9)
+    assert arrived[555_000] == pytest.approx(6 * PERIOD_NS / 1e9), "handled with the next period's input"
+    assert arrived[999_000] == pytest.approx(3 * PERIOD_NS / 1e9), "before the answer: this period's input"
+
+
 def _cmd_vel(record: Path) -> list[tuple[int, bytes]]:
     """The record's /cmd_vel as it is stored: (log time ns, CDR bytes) per message."""
     from rosbags.rosbag2 import Reader
@@ -126,3 +159,58 @@ def test_one_seed_gives_byte_identical_commands_with_both_cores_loaded(short_bun
     assert [stamp for stamp, _ in first] == [k * PERIOD_NS for k in range(len(first))], "tick k at k / 80 s"
     moving = sum(1 for _, raw in first if raw != first[0][1])
     assert moving > len(first) // 2, "the stream is the mission's commands, not only zeros"
+
+
+def test_locked_the_periods_telemetry_goes_out_just_before_the_next_beacon(tmp_path: Path) -> None:
+    """In process, step by step: nothing leaves the vehicle between two beacons; at the beacon the
+    period's frames go first, each in its own datagram, then the beacon (the daemon, whose clock stands
+    still until that beacon, stamps them as it would have on the way)."""
+    import math
+    import socket
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from tests.sil.conftest import MISSION
+    from vcrl.core.mission import load_mission
+    from vcrl.sil.vehicle import Endpoint, Vehicle, VehicleConfig
+
+    vehicle = Vehicle(VehicleConfig(mission=load_mission(MISSION), endpoint=Endpoint("127.0.0.1", 0, listen=True),
+                                    speedup=math.inf, lockstep_hz=80.0, ekf_delay=0.0))
+    daemon = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    daemon.bind(("127.0.0.1", 0))
+    daemon.setblocking(False)
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
+    parser = mavlink.MAVLink(None)
+
+    def send(msg: object) -> None:
+        daemon.sendto(msg.pack(mav), vehicle.address())  # type: ignore[attr-defined]
+
+    def received() -> list[str]:
+        names = []
+        while True:
+            try:
+                datagram = daemon.recv(65535)
+            except BlockingIOError:
+                return names
+            messages = parser.parse_buffer(datagram) or []
+            assert len(messages) == 1, "one frame per datagram"
+            names.append(messages[0].get_type())
+
+    try:
+        send(mav.heartbeat_encode(18, 8, 0, 0, 4))
+        send(mav.command_long_encode(1, 1, 511, 0, 30, 20_000, 0, 0, 0, 0, 0))  # ATTITUDE at 50 Hz
+        assert vehicle.await_peer()
+        before_beacons = []
+        for k in range(8):
+            send(mav.timesync_encode(1, k * PERIOD_NS))  # the answer is waiting when the beacon goes out
+            vehicle.step()
+            names = received()
+            assert names[-1] == "TIMESYNC", names
+            before_beacons += names[:-1]
+            for _ in range(2):
+                vehicle.step()
+                assert received() == [], "nothing between the beacons while locked"
+        assert {"COMMAND_ACK", "HEARTBEAT", "ATTITUDE"} <= set(before_beacons), before_beacons
+    finally:
+        daemon.close()
+        vehicle.close()
