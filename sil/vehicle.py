@@ -23,10 +23,15 @@ time (`runtime.telemetry.lockstep_boot_ms`), or a TIMESYNC echoing ts1, which th
 sends once a tick that commanded nothing is done. The datagrams that come after the answer
 (the rest of that tick's output) are held and handled with the next period's, so the same
 datagrams land in the same period run after run, however the two processes are scheduled.
-It does not step before the peer is heard at all. A beacon unanswered for `LOCKSTEP_RETRY` wall seconds
-is sent again (the daemon answers a repeat at once); after `lockstep_timeout` s the
-vehicle treats the daemon as gone and runs on without waiting (counted, and it locks
-again at the next answer). The clock messages are exempt from the link impairments,
+A beacon's step without an autopilot loop pass (the wheels keep the last pass's targets, so
+the tick cannot change its physics) runs its physics while the daemon computes the tick,
+after reading what the step reads of the world; the step's input is handled once the answer
+is in, as ever. Locked, a period's telemetry goes out just before the next beacon (each frame
+its own datagram, stamped by the daemon as on the way: its clock waits for that beacon). It
+does not step before the peer is heard at all. A beacon unanswered for `LOCKSTEP_RETRY` wall
+seconds is sent again (the daemon answers a repeat at once); after `lockstep_timeout` s the
+vehicle treats the daemon as gone and runs on without waiting (counted, and it locks again
+at the next answer). The clock messages are exempt from the link impairments,
 which model the radio: a cut or a lossy link does not stop time. The daemon stops
 the world, not the other way round: whatever the load, the same inputs give the same run.
 
@@ -48,7 +53,7 @@ from array import array
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from vcrl.core.jsonio import json_safe
 from vcrl.core.mission import MissionFile, Pose
@@ -134,6 +139,15 @@ class VehicleConfig:
     lockstep_hz: float | None = None
     """Lockstep with a daemon ticking at this rate (its bundle's control rate); None: real time."""
     lockstep_timeout: float = LOCKSTEP_TIMEOUT
+
+
+class _Seen(NamedTuple):
+    """What a step read of the world before its physics (`Vehicle._look`)."""
+
+    truth: TrueState | None
+    x: float
+    y: float
+    contacts: tuple[str, ...]
 
 
 class LockstepStats:
@@ -246,6 +260,8 @@ class Vehicle:
         """Waiting for answers (False once the daemon counts as gone, until it answers again)."""
         self._inbox: list[tuple[bytes, tuple[str, int]]] = []
         self._held: list[tuple[bytes, tuple[str, int]]] = []
+        self._ahead = False
+        """This step's physics already ran (while the daemon computed its tick): the world is a step on."""
         self._outbox: list[bytes] = []
         """Locked, a period's telemetry goes out just before the next beacon, each frame its own datagram:
         the daemon's clock stands still until that beacon, so it stamps them as it would have on the
@@ -343,6 +359,10 @@ class Vehicle:
             "truth_log": str(self.config.truth_log) if self.config.truth_log else None,
         }
 
+    def now(self) -> float:
+        """Vehicle time of the step being run (the world may be its physics step ahead, `_ahead`)."""
+        return (self.world.steps - self._ahead) * self.world.dt
+
     def stream_rates(self) -> dict[str, float]:
         """Mean rate each message was sent at so far (Hz of vehicle time)."""
         t = self.world.time
@@ -353,7 +373,7 @@ class Vehicle:
     def status(self) -> dict[str, Any]:
         truth = self.world.state()
         return {
-            "t": self.world.time,
+            "t": self.now(),
             "wall": time.time(),
             "truth": truth._asdict(),
             "estimate": None if self.estimate is None else self.estimate._asdict(),
@@ -397,7 +417,20 @@ class Vehicle:
         if self._pause is not None:
             self._hold(t)
         beacon = self._steps_per_tick is not None and self.world.steps % self._steps_per_tick == 0
-        answered = beacon and self._lockstep(t)
+        looping = self._loop_period is None or t >= self._next_loop - 1e-9
+        logging = t >= self._next_truth - 1e-9
+        seen: _Seen | None = None
+
+        def ahead() -> None:
+            # While the daemon computes its tick: this step's physics, which the tick cannot change
+            # without a loop pass (the wheels keep the last pass's targets), after reading what the
+            # step reads of the world before it.
+            nonlocal seen
+            seen = self._look(logging)
+            self.world.step()
+            self._ahead = True
+
+        answered = beacon and self._lockstep(t, None if looping else ahead)
         wall = time.time()
         if self._control is not None and (beacon or not self._locked):
             # Before the fault board: a fault asked for now starts in this very step. Locked, the
@@ -427,11 +460,9 @@ class Vehicle:
         for datagram in self.to_vehicle.due(t):
             for command in self.autopilot.receive(datagram, t):
                 self._note_command(command)
-        looping = self._loop_period is None or t >= self._next_loop - 1e-9
-        logging = t >= self._next_truth - 1e-9
         # The full true state and the estimate only where they are read: the autopilot's loop
         # passes (which is all the autopilot sees) and the truth log's samples.
-        truth = self.world.state() if looping or logging else None
+        truth = seen.truth if seen is not None else self.world.state() if looping or logging else None
         if looping:
             assert truth is not None
             self.estimate = self.estimator.update(t, truth)
@@ -454,12 +485,17 @@ class Vehicle:
                 self._outbox.append(datagram)
             else:
                 self._send(datagram)
-        self._watch_world(t, truth)
+        if seen is None:
+            seen = self._look(logging, truth)
+        self._watch_world(t, seen)
         if logging:
-            assert truth is not None
+            assert seen.truth is not None
             self._next_truth += 1.0 / self.config.truth_hz
-            self._log_state(t, wall, truth)
-        self.world.step()
+            self._log_state(t, wall, seen.truth)
+        if self._ahead:
+            self._ahead = False
+        else:
+            self.world.step()
 
     def _loop(self, t: float) -> None:
         """The autopilot's main loop: supervision, streams, then the drive controller."""
@@ -477,9 +513,10 @@ class Vehicle:
         self.world.set_wheel_speeds(wheels.left, wheels.right)
 
     # -- lockstep ------------------------------------------------------------------------
-    def _lockstep(self, t: float) -> bool:
-        """Send the time beacon of this control period and wait for the daemon's answer (bounded);
-        True when it came while locked (the period's input is then complete in the inbox)."""
+    def _lockstep(self, t: float, meanwhile: Callable[[], None] | None = None) -> bool:
+        """Send the time beacon of this control period and wait for the daemon's answer (bounded),
+        running `meanwhile` first when it is to be waited for; True when it came while locked (the
+        period's input is then complete in the inbox)."""
         if self._peer is None or self.lockstep.released:
             return False
         ns = self.world.steps * 1_000_000_000 // round(self.config.physics_hz)
@@ -493,6 +530,8 @@ class Vehicle:
             before = self.lockstep.answered
             self._inbox.extend(self._receive_link(ns))
             return self._locked and self.lockstep.answered > before  # locked again by this very answer
+        if meanwhile is not None:
+            meanwhile()
         answered = False
         began = time.monotonic()
         resend = began + LOCKSTEP_RETRY
@@ -582,7 +621,7 @@ class Vehicle:
                 continue
             if not self._locked and not self.lockstep.released:
                 self._locked = True
-                self._event(event="lockstep_regained", t=self.world.time)
+                self._event(event="lockstep_regained", t=self.now())
             is_answer, value = mark
             if beacon_ns is not None and value == (beacon_ns if is_answer else lockstep_boot_ms(beacon_ns)):
                 self.lockstep.answered += 1
@@ -665,12 +704,23 @@ class Vehicle:
         elif spec.kind == "mode" and spec.value is not None:
             self.autopilot.force_mode(spec.value, t)
 
-    def _watch_world(self, t: float, truth: TrueState | None) -> None:
-        """Collisions and leaving the site, every step (`truth`: this step's state if already read)."""
+    def _look(self, logging: bool, truth: TrueState | None = None) -> _Seen:
+        """What a step reads of the world before its physics: the robot's place and contacts, and its full
+        state where it is logged or a contact changed (`truth`: this step's state if already read)."""
+        if truth is None and logging:
+            truth = self.world.state()
         x, y = (truth.x, truth.y) if truth is not None else self.world.position()
         contacts = self.world.contacts(x, y)
+        if contacts != self._contacts and truth is None:
+            truth = self.world.state()
+        return _Seen(truth, x, y, contacts)
+
+    def _watch_world(self, t: float, seen: _Seen) -> None:
+        """Collisions and leaving the site, every step, from what the step saw before its physics."""
+        x, y, contacts = seen.x, seen.y, seen.contacts
         if contacts != self._contacts:
-            truth = truth or self.world.state()
+            truth = seen.truth
+            assert truth is not None
             # Sorted: the truth log's events come in one order run after run (sets of str do not).
             for name in sorted(set(contacts) - set(self._contacts)):
                 self._event(event="collision", t=t, obstacle=name, x=truth.x, y=truth.y, psi=truth.psi, v=truth.v)

@@ -214,3 +214,64 @@ def test_locked_the_periods_telemetry_goes_out_just_before_the_next_beacon(tmp_p
     finally:
         daemon.close()
         vehicle.close()
+
+
+def _scripted_run(tmp_path: Path, name: str, ticks: int, *, ahead: bool) -> list[dict[str, Any]]:
+    """`ticks` control periods of an in-process vehicle under a scripted daemon (GUIDED, armed, then a
+    turning drive, each tick's command its answer); its truth log without the wall-clock stamps."""
+    import json
+    import math
+    import socket
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from tests.sil.conftest import MISSION
+    from vcrl.core.mission import load_mission
+    from vcrl.runtime.telemetry import lockstep_boot_ms
+    from vcrl.sil.vehicle import Endpoint, Vehicle, VehicleConfig
+
+    truth = tmp_path / f"{name}.jsonl"
+    vehicle = Vehicle(VehicleConfig(mission=load_mission(MISSION), endpoint=Endpoint("127.0.0.1", 0, listen=True),
+                                    speedup=math.inf, lockstep_hz=80.0, ekf_delay=0.0, truth_log=truth, seed=3,
+                                    truth_hz=240.0))  # every step: also those whose physics runs early
+    if not ahead:  # the plain order: every step's physics after its input
+        plain = vehicle._lockstep
+        vehicle._lockstep = lambda t, meanwhile=None: plain(t)  # type: ignore[method-assign]
+    daemon = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    daemon.bind(("127.0.0.1", 0))
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
+
+    def send(msg: Any) -> None:
+        daemon.sendto(msg.pack(mav), vehicle.address())
+
+    try:
+        send(mav.heartbeat_encode(18, 8, 0, 0, 4))
+        assert vehicle.await_peer()
+        for k in range(ticks):
+            ns = k * PERIOD_NS
+            if k == 10:
+                send(mav.command_long_encode(1, 1, 176, 0, 1, 15, 0, 0, 0, 0, 0))  # GUIDED
+                send(mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))  # arm
+            speed, rate = (0.0, 0.0) if k < 20 else (1.0, 0.6 * math.sin(k / 25.0))
+            send(mav.set_position_target_local_ned_encode(lockstep_boot_ms(ns), 1, 1, 8, 1511, 0, 0, 0, speed, 0, 0,
+                                                          0, 0, 0, 0, rate))
+            for _ in range(3):
+                vehicle.step()
+        assert vehicle.lockstep.answered == ticks and vehicle.lockstep.retries == 0
+    finally:
+        daemon.close()
+        vehicle.close()
+    records = [json.loads(line) for line in truth.read_text().splitlines()]
+    for record in records:
+        record.pop("wall", None)
+    return records
+
+
+def test_a_steps_physics_run_while_the_daemon_ticks_changes_nothing(tmp_path: Path) -> None:
+    """Without a loop pass at a beacon's step, that step's physics runs while the vehicle waits for
+    the tick: the truth log (states, commands, events) is the plain order's, record for record."""
+    early = _scripted_run(tmp_path, "early", 240, ahead=True)
+    plain = _scripted_run(tmp_path, "plain", 240, ahead=False)
+    states = [r for r in early if r["type"] == "state"]
+    assert len(states) > 100 and max(abs(r["v"]) for r in states) > 0.5, "the robot drove"
+    assert early == plain
