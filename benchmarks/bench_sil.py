@@ -8,10 +8,11 @@ personality) and the unmodified daemon as separate processes over UDP on 127.0.0
 the start pose uniform over c0's entry region.
 
 Figures: lockstep throughput (simulated seconds per wall second, in all and per core) of one run
-at a time and of two at once (`--jobs 2`), the children forked from the harness's fork servers, beside
+at a time (its two batches, the first and the last one-run batch, pooled) and of two at once
+(`--jobs 2`), the children forked from the harness's fork servers, beside
 the same batches with every child started by exec (`start_up_paths`), and beside a real-time run in the same benchmark (goal >= 10x
-real time per core, and 200 missions in <= 10 min: quick runs 1 + 4 lockstep runs and extrapolates
-the 200, full runs 4 + 200 and measures them), each batch with the CPU seconds per mission of its
+real time per core, and 200 missions in <= 10 min: quick runs 2 x 1 + 4 lockstep runs and extrapolates
+the 200, full runs 2 x 4 + 200 and measures them), each batch with the CPU seconds per mission of its
 child processes (the vehicle's own count beside the rest: daemon, startups) and the load average
 around it, since the machine is shared; the
 success rate over the two-at-once batch (goal >= 0.95) with its 95%
@@ -128,16 +129,19 @@ def _batch(bundle: Path, scratch: Path, name: str, **fields: Any) -> tuple[Any, 
     return report, cost.end()
 
 
-def _throughput(report: Any, cost: Batch, jobs: int) -> dict[str, Any]:
-    """Simulated seconds per wall second of a batch, in all and per core used, and the CPU it took:
-    per mission, the vehicle's share (its own count), the rest of the children (the daemon, and both
-    processes' startup) and the harness's."""
-    runs = report.all_runs
-    wall = cost.wall
+def _throughput(reports: list[Any], costs: list[Batch], jobs: int) -> dict[str, Any]:
+    """Simulated seconds per wall second of one or more batches of the same kind (pooled: their
+    simulated and wall seconds added), in all and per core used, and the CPU they took: per mission,
+    the vehicle's share (its own count), the rest of the children (the daemon, and both processes'
+    startup) and the harness's."""
+    runs = [run for report in reports for run in report.all_runs]
+    wall = sum(cost.wall for cost in costs)
+    children_cpu = sum(cost.children_cpu for cost in costs)
+    harness_cpu = sum(cost.harness_cpu for cost in costs)
     sim = sum(run.sim_time or 0.0 for run in runs)
     cores = min(jobs, os.cpu_count() or 1)
     vehicle_cpu = [run.vehicle["cpu_s"] for run in runs if run.vehicle.get("cpu_s") is not None]
-    cpu_per_mission = cost.children_cpu / len(runs) if runs else None
+    cpu_per_mission = children_cpu / len(runs) if runs else None
     return {"runs": len(runs), "jobs": jobs, "sim_s": sim, "wall_s": wall,
             "sim_per_wall": sim / wall if wall > 0 else None,
             "sim_per_wall_per_core": sim / wall / cores if wall > 0 else None,
@@ -146,30 +150,17 @@ def _throughput(report: Any, cost: Batch, jobs: int) -> dict[str, Any]:
             "vehicle_cpu_per_mission_s": statistics.fmean(vehicle_cpu) if vehicle_cpu else None,
             "daemon_and_rest_cpu_per_mission_s": (
                 cpu_per_mission - statistics.fmean(vehicle_cpu) if vehicle_cpu and cpu_per_mission else None),
-            "harness_cpu_per_mission_s": cost.harness_cpu / len(runs) if runs else None,
-            "sim_per_cpu_s": sim / (cost.children_cpu + cost.harness_cpu) if cost.children_cpu > 0 else None,
-            "load_average": [cost.load_before, cost.load_after],
-            "system_faults": len(report.system_faults())}
-
-
-def _mean(first: dict[str, Any], second: dict[str, Any]) -> dict[str, Any]:
-    """Two batches' figures as one: runs and system faults added, the rates and costs averaged, the
-    load average's range."""
-    out = dict(first)
-    for key in ("runs", "system_faults"):
-        out[key] = first[key] + second[key]
-    for key in ("sim_per_wall_per_core", "wall_per_mission_s", "cpu_per_mission_s", "harness_cpu_per_mission_s"):
-        a, b = first[key], second[key]
-        out[key] = None if a is None or b is None else (a + b) / 2
-    loads = [*first["load_average"], *second["load_average"]]
-    out["load_average"] = [min(loads), max(loads)]
-    return out
+            "harness_cpu_per_mission_s": harness_cpu / len(runs) if runs else None,
+            "sim_per_cpu_s": sim / (children_cpu + harness_cpu) if children_cpu > 0 else None,
+            "load_average": [min(c.load_before for c in costs), max(c.load_after for c in costs)],
+            "batches": len(costs),
+            "system_faults": sum(len(report.system_faults()) for report in reports)}
 
 
 def _start_up_paths(pairs: dict[str, tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any]:
     """Each batch with its children forked from the fork servers beside the same batch with every child
     started by exec (4 runs for two at once also in the full benchmark; one run at a time: two batches
-    each way, in the order fork, exec, exec, fork, averaged): throughput and CPU per mission."""
+    each way, in the order fork, exec, exec, fork, pooled): throughput and CPU per mission."""
     keys = ("runs", "sim_per_wall_per_core", "wall_per_mission_s", "cpu_per_mission_s", "harness_cpu_per_mission_s",
             "load_average", "system_faults")
     out: dict[str, Any] = {}
@@ -251,16 +242,18 @@ def run(quick: bool) -> dict[str, Any]:
         realtime_matrix = None
         if not quick:
             realtime_matrix, _ = _batch(bundle, scratch, "matrix-realtime", matrix=cases, lockstep=False)
-    jobs1, jobs2 = _throughput(single, single_cost, 1), _throughput(report, batch_cost, 2)
+    # One run at a time: both of its fork-server batches pooled (the first and the last one-run
+    # batch), so one slow moment of this VM does not make the figure alone.
+    jobs1 = _throughput([single, fork1b], [single_cost, fork1b_cost], 1)
+    jobs2 = _throughput([report], [batch_cost], 2)
     throughput: dict[str, Any] = {
         "lockstep_jobs1": jobs1,
         "lockstep_jobs2": jobs2,
         "start_up_paths": _start_up_paths({
-            "jobs1": (_mean(jobs1, _throughput(fork1b, fork1b_cost, 1)),
-                      _mean(_throughput(exec1, exec1_cost, 1), _throughput(exec1b, exec1b_cost, 1))),
-            "jobs2": (jobs2, _throughput(exec2, exec2_cost, 2)),
+            "jobs1": (jobs1, _throughput([exec1, exec1b], [exec1_cost, exec1b_cost], 1)),
+            "jobs2": (jobs2, _throughput([exec2], [exec2_cost], 2)),
         }),
-        "realtime": _throughput(realtime, realtime_cost, 1),
+        "realtime": _throughput([realtime], [realtime_cost], 1),
         "goal_per_core": GOAL_SPEEDUP,
         "goal_200_missions_wall_s": GOAL_200_WALL,
         "record_readback": readback,
