@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import random
+import struct
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -195,6 +196,12 @@ def fast_message(frame: wire.Frame) -> Message | None:
         frame.msg_id, 0, frame.raw[3], len(frame.payload), frame.seq, frame.system_id, frame.component_id
     )
     return msg
+
+
+_TIMESYNC = wire.PACKERS["timesync"]
+_TIMESYNC_STRUCT = struct.Struct("<qq")
+"""TIMESYNC's payload (tc1, ts1), packed directly: the beacon goes out every control period."""
+assert _TIMESYNC.payload({"tc1": 1, "ts1": 2}) == _TIMESYNC_STRUCT.pack(1, 2)
 
 
 def _quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
@@ -402,7 +409,8 @@ class Autopilot:
 
     def timesync_request(self, ns: int) -> bytes:
         """A TIMESYNC request carrying the vehicle's time (ns): the lockstep clock's beacon."""
-        return self._frame(Packed("timesync", {"tc1": 0, "ts1": ns, "target_system": 0, "target_component": 0}))
+        return wire.frame_bytes(_TIMESYNC, _TIMESYNC_STRUCT.pack(0, ns), self.mav.seq, self.system_id,
+                                self.component_id)
 
     def drain(self) -> list[bytes]:
         """Datagrams to send (one MAVLink frame each), oldest first."""

@@ -220,6 +220,8 @@ class FaultBoard:
         return any(r.spec.kind == kind and r.active(now) for r in self.records)
 
     def telemetry(self, now: float) -> TelemetryState:
+        if not self.records:
+            return TelemetryState.NORMAL
         if self._active(now, "freeze"):
             return TelemetryState.SILENT
         if self._active(now, "nan"):

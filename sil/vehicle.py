@@ -437,10 +437,14 @@ class Vehicle:
             # socket is read while the beacon waits, so once per control period is enough.
             for request, address in self._receive(self._control):
                 self._control_request(request, address, t)
-        for record in self.faults.starting(t, wall):
-            self._start_fault(record, t)
-        cut = self.faults.link_cut(t)
-        extra_loss = self.faults.extra_loss(t)
+        faults = self.faults
+        if faults.records:
+            for record in faults.starting(t, wall):
+                self._start_fault(record, t)
+            cut = faults.link_cut(t)
+            extra_loss = faults.extra_loss(t)
+        else:
+            cut, extra_loss = False, 0.0
         inbox, self._inbox = self._inbox, []
         if not self._locked and self._held:
             inbox[:0], self._held = self._held, []
@@ -467,10 +471,12 @@ class Vehicle:
             assert truth is not None
             self.estimate = self.estimator.update(t, truth)
             self._loop(t)
-        for event in self.autopilot.events:
-            self._event(**event)
-        self.autopilot.events.clear()
-        for datagram in self.autopilot.drain():
+        autopilot = self.autopilot
+        if autopilot.events:
+            for event in autopilot.events:
+                self._event(**event)
+            autopilot.events.clear()
+        for datagram in autopilot.drain():
             if cut:
                 self.to_runtime.sent += 1
                 self.to_runtime.lost += 1

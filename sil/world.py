@@ -273,10 +273,12 @@ class World:
     def contacts(self, x: float | None = None, y: float | None = None) -> tuple[str, ...]:
         """Names of the obstacles the robot touches now (sorted, unique); given the robot's (x, y), none
         when it is out of reach of every obstacle (the per-step case: cheaper than asking pybullet)."""
-        if x is not None and y is not None and not any(
-            xmin <= x <= xmax and ymin <= y <= ymax for xmin, xmax, ymin, ymax in self._near_boxes
-        ):
-            return ()
+        if x is not None and y is not None:
+            for xmin, xmax, ymin, ymax in self._near_boxes:
+                if xmin <= x <= xmax and ymin <= y <= ymax:
+                    break
+            else:
+                return ()
         touching = {
             self.obstacle_names[point[2]]
             for point in self._pb.getContactPoints(bodyA=self.robot, physicsClientId=self._cid)
