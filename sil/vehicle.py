@@ -18,12 +18,20 @@ closed-loop runs with the daemon use speedup 1, and a starved process is a real 
 Lockstep (`lockstep_hz`, the daemon's control rate, with `vcrl run --clock vehicle`):
 the vehicle's time reaches the daemon over the same UDP socket as a MAVLink TIMESYNC
 request (tc1 = 0, ts1 = vehicle time in ns) at every control period, and the vehicle
-steps no further until the daemon's answer (TIMESYNC, ts1 echoed), which the daemon
-sends once the tick of that period and everything it sent are done. It does not step
-before the peer is heard at all. A beacon unanswered for `LOCKSTEP_RETRY` wall seconds
-is sent again (the daemon answers a repeat at once); after `lockstep_timeout` s the
-vehicle treats the daemon as gone and runs on without waiting (counted, and it locks
-again at the next answer). The clock messages are exempt from the link impairments,
+steps no further until the daemon's answer: the tick's command, stamped with the beacon's
+time (`runtime.telemetry.lockstep_boot_ms`), or a TIMESYNC echoing ts1, which the daemon
+sends once a tick that commanded nothing is done. The datagrams that come after the answer
+(the rest of that tick's output) are held and handled with the next period's, so the same
+datagrams land in the same period run after run, however the two processes are scheduled.
+A beacon's step without an autopilot loop pass (the wheels keep the last pass's targets, so
+the tick cannot change its physics) runs its physics while the daemon computes the tick,
+after reading what the step reads of the world; the step's input is handled once the answer
+is in, as ever. Locked, a period's telemetry goes out just before the next beacon (each frame
+its own datagram, stamped by the daemon as on the way: its clock waits for that beacon). It
+does not step before the peer is heard at all. A beacon unanswered for `LOCKSTEP_RETRY` wall
+seconds is sent again (the daemon answers a repeat at once); after `lockstep_timeout` s the
+vehicle treats the daemon as gone and runs on without waiting (counted, and it locks again
+at the next answer). The clock messages are exempt from the link impairments,
 which model the radio: a cut or a lossy link does not stop time. The daemon stops
 the world, not the other way round: whatever the load, the same inputs give the same run.
 
@@ -45,11 +53,12 @@ from array import array
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from vcrl.core.jsonio import json_safe
 from vcrl.core.mission import MissionFile, Pose
 from vcrl.runtime import wire
+from vcrl.runtime.telemetry import lockstep_boot_ms
 from vcrl.sil.autopilot import PERSONALITIES, Autopilot, MotionCommand, geodesy_for
 from vcrl.sil.drive import DriveLimits, SkidSteerDrive
 from vcrl.sil.errors import SilError
@@ -69,6 +78,8 @@ LOCKSTEP_TIMEOUT = 5.0
 PEER_TIMEOUT = 120.0
 """Wall seconds a lockstep vehicle waits for its peer's first datagram before it runs without."""
 TIMESYNC_ID = 111
+TARGET_ID = 84
+"""SET_POSITION_TARGET_LOCAL_NED: the daemon's command, whose time_boot_ms answers a lockstep beacon."""
 
 
 @dataclass(frozen=True)
@@ -128,6 +139,15 @@ class VehicleConfig:
     lockstep_hz: float | None = None
     """Lockstep with a daemon ticking at this rate (its bundle's control rate); None: real time."""
     lockstep_timeout: float = LOCKSTEP_TIMEOUT
+
+
+class _Seen(NamedTuple):
+    """What a step read of the world before its physics (`Vehicle._look`)."""
+
+    truth: TrueState | None
+    x: float
+    y: float
+    contacts: tuple[str, ...]
 
 
 class LockstepStats:
@@ -239,6 +259,14 @@ class Vehicle:
         self._locked = config.lockstep_hz is not None
         """Waiting for answers (False once the daemon counts as gone, until it answers again)."""
         self._inbox: list[tuple[bytes, tuple[str, int]]] = []
+        self._held: list[tuple[bytes, tuple[str, int]]] = []
+        self._ahead = False
+        """This step's physics already ran (while the daemon computed its tick): the world is a step on."""
+        self._outbox: list[bytes] = []
+        """Locked, a period's telemetry goes out just before the next beacon, each frame its own datagram:
+        the daemon's clock stands still until that beacon, so it stamps them as it would have on the
+        way, and it wakes once a period instead of once a datagram."""
+        """Datagrams that came after a beacon's answer: the next period's input."""
         self._pause: tuple[float | None, str | None] | None = None
         self.paused = False
         """Held still by a control `pause` until `resume`."""
@@ -331,6 +359,10 @@ class Vehicle:
             "truth_log": str(self.config.truth_log) if self.config.truth_log else None,
         }
 
+    def now(self) -> float:
+        """Vehicle time of the step being run (the world may be its physics step ahead, `_ahead`)."""
+        return (self.world.steps - self._ahead) * self.world.dt
+
     def stream_rates(self) -> dict[str, float]:
         """Mean rate each message was sent at so far (Hz of vehicle time)."""
         t = self.world.time
@@ -341,7 +373,7 @@ class Vehicle:
     def status(self) -> dict[str, Any]:
         truth = self.world.state()
         return {
-            "t": self.world.time,
+            "t": self.now(),
             "wall": time.time(),
             "truth": truth._asdict(),
             "estimate": None if self.estimate is None else self.estimate._asdict(),
@@ -385,22 +417,41 @@ class Vehicle:
         if self._pause is not None:
             self._hold(t)
         beacon = self._steps_per_tick is not None and self.world.steps % self._steps_per_tick == 0
-        if beacon:
-            self._lockstep(t)
+        looping = self._loop_period is None or t >= self._next_loop - 1e-9
+        logging = t >= self._next_truth - 1e-9
+        seen: _Seen | None = None
+
+        def ahead() -> None:
+            # While the daemon computes its tick: this step's physics, which the tick cannot change
+            # without a loop pass (the wheels keep the last pass's targets), after reading what the
+            # step reads of the world before it.
+            nonlocal seen
+            seen = self._look(logging)
+            self.world.step()
+            self._ahead = True
+
+        answered = beacon and self._lockstep(t, None if looping else ahead)
         wall = time.time()
         if self._control is not None and (beacon or not self._locked):
             # Before the fault board: a fault asked for now starts in this very step. Locked, the
             # socket is read while the beacon waits, so once per control period is enough.
             for request, address in self._receive(self._control):
                 self._control_request(request, address, t)
-        for record in self.faults.starting(t, wall):
-            self._start_fault(record, t)
-        cut = self.faults.link_cut(t)
-        extra_loss = self.faults.extra_loss(t)
+        faults = self.faults
+        if faults.records:
+            for record in faults.starting(t, wall):
+                self._start_fault(record, t)
+            cut = faults.link_cut(t)
+            extra_loss = faults.extra_loss(t)
+        else:
+            cut, extra_loss = False, 0.0
         inbox, self._inbox = self._inbox, []
-        if beacon or not self._locked:
-            # Locked, the daemon sends only inside its tick, which ends with the answer that
-            # _lockstep waited for: between beacons the socket has nothing to read.
+        if not self._locked and self._held:
+            inbox[:0], self._held = self._held, []
+        if not answered and (beacon or not self._locked):
+            # Answered, this period's input is what came up to the answer (what follows is the next
+            # period's); locked, the daemon sends only in reply to the vehicle: between beacons the
+            # socket holds nothing of this period.
             inbox += self._receive_link()
         for datagram, address in inbox:
             if cut:
@@ -413,38 +464,44 @@ class Vehicle:
         for datagram in self.to_vehicle.due(t):
             for command in self.autopilot.receive(datagram, t):
                 self._note_command(command)
-        looping = self._loop_period is None or t >= self._next_loop - 1e-9
-        logging = t >= self._next_truth - 1e-9
         # The full true state and the estimate only where they are read: the autopilot's loop
         # passes (which is all the autopilot sees) and the truth log's samples.
-        truth = self.world.state() if looping or logging else None
+        truth = seen.truth if seen is not None else self.world.state() if looping or logging else None
         if looping:
             assert truth is not None
             self.estimate = self.estimator.update(t, truth)
             self._loop(t)
-        for event in self.autopilot.events:
-            self._event(**event)
-        self.autopilot.events.clear()
-        for datagram in self.autopilot.drain():
+        autopilot = self.autopilot
+        if autopilot.events:
+            for event in autopilot.events:
+                self._event(**event)
+            autopilot.events.clear()
+        for datagram in autopilot.drain():
             if cut:
                 self.to_runtime.sent += 1
                 self.to_runtime.lost += 1
             else:
                 self.to_runtime.push(datagram, t, extra_loss)
+        if self._outbox and not self._locked:
+            self._flush()
         for datagram in self.to_runtime.due(t):
             if self._peer is None:
                 self.to_runtime.lost += 1  # nobody to send to yet (listening, no peer heard)
-                continue
-            try:
-                self._sock.sendto(datagram, self._peer)
-            except OSError:
-                self.to_runtime.lost += 1
-        self._watch_world(t, truth)
+            elif self._locked:
+                self._outbox.append(datagram)
+            else:
+                self._send(datagram)
+        if seen is None:
+            seen = self._look(logging, truth)
+        self._watch_world(t, seen)
         if logging:
-            assert truth is not None
+            assert seen.truth is not None
             self._next_truth += 1.0 / self.config.truth_hz
-            self._log_state(t, wall, truth)
-        self.world.step()
+            self._log_state(t, wall, seen.truth)
+        if self._ahead:
+            self._ahead = False
+        else:
+            self.world.step()
 
     def _loop(self, t: float) -> None:
         """The autopilot's main loop: supervision, streams, then the drive controller."""
@@ -462,17 +519,26 @@ class Vehicle:
         self.world.set_wheel_speeds(wheels.left, wheels.right)
 
     # -- lockstep ------------------------------------------------------------------------
-    def _lockstep(self, t: float) -> None:
-        """Send the time beacon of this control period and wait for the daemon's answer (bounded)."""
+    def _lockstep(self, t: float, meanwhile: Callable[[], None] | None = None) -> bool:
+        """Send the time beacon of this control period and wait for the daemon's answer (bounded),
+        running `meanwhile` first when it is to be waited for; True when it came while locked (the
+        period's input is then complete in the inbox)."""
         if self._peer is None or self.lockstep.released:
-            return
+            return False
         ns = self.world.steps * 1_000_000_000 // round(self.config.physics_hz)
         beacon = self.autopilot.timesync_request(ns)
         self.lockstep.beacons += 1
+        self._flush()
         self._send_clock(beacon)
+        self._inbox.extend(self._held)  # the rest of the last answered tick: sent before this beacon's answer
+        self._held = []
         if not self._locked:
+            before = self.lockstep.answered
             self._inbox.extend(self._receive_link(ns))
-            return
+            return self._locked and self.lockstep.answered > before  # locked again by this very answer
+        if meanwhile is not None:
+            meanwhile()
+        answered = False
         began = time.monotonic()
         resend = began + LOCKSTEP_RETRY
         give_up = began + self.config.lockstep_timeout
@@ -499,8 +565,10 @@ class Vehicle:
                 before = self.lockstep.answered
                 self._inbox.extend(self._receive_link(ns))
                 if self.lockstep.answered > before:
+                    answered = self._locked
                     break
         self.lockstep.wait += time.monotonic() - began
+        return answered
 
     def _hold(self, t: float) -> None:
         """Stand still at the pause's moment, answering the control socket, until resumed."""
@@ -521,41 +589,69 @@ class Vehicle:
         self._pause = None
         self.paused = False
 
+    def _send(self, datagram: bytes) -> None:
+        assert self._peer is not None
+        try:
+            self._sock.sendto(datagram, self._peer)
+        except OSError:
+            self.to_runtime.lost += 1
+
+    def _flush(self) -> None:
+        """Send the telemetry held back while locked, in order."""
+        for datagram in self._outbox:
+            self._send(datagram)
+        self._outbox.clear()
+
     def _send_clock(self, datagram: bytes) -> None:
         assert self._peer is not None
         with contextlib.suppress(OSError):
             self._sock.sendto(datagram, self._peer)
 
     def _receive_link(self, beacon_ns: int | None = None) -> list[tuple[bytes, tuple[str, int]]]:
-        """The MAVLink socket's datagrams, less the daemon's TIMESYNC answers (clock traffic): an
-        answer to `beacon_ns` counts, and any answer locks a vehicle that had given up again."""
+        """The MAVLink socket's datagrams, less the daemon's TIMESYNC answers (clock traffic).
+
+        Waiting on the beacon `beacon_ns`, its answer counts: a TIMESYNC echoing it, or a command
+        stamped with its time (kept: it is also the tick's command). Locked, what came after the
+        answer is held for the next period. Any answer or command locks a vehicle that had given
+        up again (the daemon is there).
+        """
         out = []
-        for datagram, address in self._receive(self._sock):
-            echoed = self._timesync_answer(datagram)
-            if echoed is None:
+        received = self._receive(self._sock)
+        for index, (datagram, address) in enumerate(received):
+            mark = self._clock_mark(datagram)
+            if mark is None or not mark[0]:  # not a TIMESYNC answer: input for the autopilot
                 if self.config.endpoint.listen and self._peer is None:
                     self._peer = address
                 out.append((datagram, address))
+            if mark is None:
                 continue
             if not self._locked and not self.lockstep.released:
                 self._locked = True
-                self._event(event="lockstep_regained", t=self.world.time)
-            if echoed == beacon_ns:
+                self._event(event="lockstep_regained", t=self.now())
+            is_answer, value = mark
+            if beacon_ns is not None and value == (beacon_ns if is_answer else lockstep_boot_ms(beacon_ns)):
                 self.lockstep.answered += 1
+                if self._locked:
+                    self._held.extend(received[index + 1:])
+                    break
         return out
 
-    def _timesync_answer(self, datagram: bytes) -> int | None:
-        """ts1 of a TIMESYNC answer (tc1 != 0) in this datagram, else None (a cheap header check first)."""
-        if self.config.lockstep_hz is None:
+    def _clock_mark(self, datagram: bytes) -> tuple[bool, int] | None:
+        """(True, ts1) for a TIMESYNC answer (tc1 != 0), (False, time_boot_ms) for a command, None for
+        any other datagram or outside lockstep (a cheap header check first)."""
+        if self.config.lockstep_hz is None or len(datagram) < 10 or datagram[0] != 0xFD:
+            return None
+        msg_id = datagram[7] | datagram[8] << 8 | datagram[9] << 16
+        if msg_id != TIMESYNC_ID and msg_id != TARGET_ID:
             return None
         # The daemon speaks MAVLink 2 (runtime.wire, which parses each datagram on its own, so hostile
         # bytes leave nothing behind for the next).
-        if len(datagram) < 10 or datagram[0] != 0xFD or datagram[7] | datagram[8] << 8 | datagram[9] << 16 != TIMESYNC_ID:
-            return None
         for frame in wire.parse(datagram).frames:
+            if frame.msg_id == TARGET_ID:
+                return False, int.from_bytes(frame.payload[:4], "little")  # time_boot_ms, the first field
             msg = wire.decode(frame)
             if isinstance(msg, wire.Timesync) and msg.tc1 != 0:
-                return int(msg.ts1)
+                return True, int(msg.ts1)
         return None
 
     def await_peer(self, should_stop: Callable[[], bool] = lambda: False) -> bool:
@@ -614,12 +710,23 @@ class Vehicle:
         elif spec.kind == "mode" and spec.value is not None:
             self.autopilot.force_mode(spec.value, t)
 
-    def _watch_world(self, t: float, truth: TrueState | None) -> None:
-        """Collisions and leaving the site, every step (`truth`: this step's state if already read)."""
+    def _look(self, logging: bool, truth: TrueState | None = None) -> _Seen:
+        """What a step reads of the world before its physics: the robot's place and contacts, and its full
+        state where it is logged or a contact changed (`truth`: this step's state if already read)."""
+        if truth is None and logging:
+            truth = self.world.state()
         x, y = (truth.x, truth.y) if truth is not None else self.world.position()
         contacts = self.world.contacts(x, y)
+        if contacts != self._contacts and truth is None:
+            truth = self.world.state()
+        return _Seen(truth, x, y, contacts)
+
+    def _watch_world(self, t: float, seen: _Seen) -> None:
+        """Collisions and leaving the site, every step, from what the step saw before its physics."""
+        x, y, contacts = seen.x, seen.y, seen.contacts
         if contacts != self._contacts:
-            truth = truth or self.world.state()
+            truth = seen.truth
+            assert truth is not None
             # Sorted: the truth log's events come in one order run after run (sets of str do not).
             for name in sorted(set(contacts) - set(self._contacts)):
                 self._event(event="collision", t=t, obstacle=name, x=truth.x, y=truth.y, psi=truth.psi, v=truth.v)
@@ -734,6 +841,7 @@ class Vehicle:
                 if lag > MAX_LAG:
                     self.timing.slips += 1
                     deadline = finished
+        self._flush()
         summary = self.summary()
         self._log("summary", **summary)
         return summary
