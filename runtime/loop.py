@@ -190,7 +190,8 @@ class LockstepPeer(Protocol):
         ...
 
     def tick_done(self) -> None:
-        """Tell the vehicle that every tick due by its newest beacon is done (once per beacon)."""
+        """Tell the vehicle that every tick due by its newest beacon is done (once per beacon; a link
+        whose tick command already answered the beacon sends nothing more)."""
         ...
 
 
@@ -198,7 +199,9 @@ class LockstepLoop(FixedRateLoop):
     """`FixedRateLoop`'s deadlines on the vehicle's clock, paced by the vehicle.
 
     `wait()` first answers the newest beacon (the previous tick, and everything the daemon
-    sent in it, is complete), then idles on the link until a beacon reaches the next
+    sent in it, is complete; over MAVLink the tick's command, stamped with the beacon's time,
+    was that answer already, and `tick_done` covers a tick that commanded nothing), then idles
+    on the link until a beacon reaches the next
     deadline; a beacon that brings no deadline is answered at once, so the vehicle may run
     at any control rate. Beacons are whole nanoseconds and deadlines floats: a deadline
     counts as reached `LOCKSTEP_EPSILON` early. After `silence` wall seconds without a new
