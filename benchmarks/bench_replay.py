@@ -13,9 +13,10 @@ in one process, each repeated and the best taken:
 
 Figures are odometry messages per second; `ratio_*` is replay throughput over raw
 read throughput. Goal (issue 9): >= 20,000 odometry messages/s through the full path; issue 18:
-the same with the output record written, beside the run without it. The `cpu_*` figures are the
-same runs timed in this process's CPU time (a shared machine's wall clock counts other processes);
-the 1-minute load average before and after the run goes beside them.
+the same with the output record written, beside the run without it (the two alternate, 3 pairs
+per repeat, best of each). The `cpu_*` figures are the same runs timed in this process's CPU time
+(a shared machine's wall clock counts other processes); the 1-minute load average before and
+after the run goes beside them.
 
 `memory`: peak RSS of `vcrl replay` in its own process on 600-message bags with a stray zero stamp,
 a 30-day gap and a 10-year jump, and on a bag of about 10 MB (goal: under 200 MB whatever the stamps).
@@ -40,6 +41,10 @@ def _best(repeats: int, work: Any, clock: Any = time.perf_counter) -> tuple[floa
         value = work()
         best = min(best, clock() - start)
     return best, value
+
+
+_PAIRS = 3
+"""Alternated runs without and with the record, per repeat."""
 
 
 def _raw_read(path: Path) -> int:
@@ -71,10 +76,7 @@ def _case(directory: Path, bundle: Any, rate_hz: float, repeats: int) -> dict[st
             return len(opened.odometry("/odom"))
 
     read_s, _ = _best(repeats, read)
-    replay_s, result = _best(repeats, lambda: replay(prepare_replay(bag, initial), bundle))
-    assert result.final_state.value == "succeeded", result.result_reason
-
-    outputs = iter(range(2 * repeats))
+    outputs = iter(range(_PAIRS * repeats))
 
     def with_record() -> Any:
         inp = prepare_replay(bag, initial)
@@ -84,11 +86,21 @@ def _case(directory: Path, bundle: Any, rate_hz: float, repeats: int) -> dict[st
         finally:
             recorder.close()
 
-    record_s, _ = _best(repeats, with_record)
-    # The same two runs in CPU time of this process: on a shared machine the wall clock also counts
-    # the time other processes held the cores, which says nothing about the replay.
-    replay_cpu_s, _ = _best(repeats, lambda: replay(prepare_replay(bag, initial), bundle), time.process_time)
-    record_cpu_s, _ = _best(repeats, with_record, time.process_time)
+    # The runs without and with the record alternate, each timed on the wall clock and in this
+    # process's CPU time (on a shared machine the wall clock also counts the time other processes
+    # held the cores), and the best of each is taken: this VM's speed drifts by a third within
+    # seconds, and alternating puts both through the same drift.
+    timed: dict[str, list[tuple[float, float]]] = {"replay": [], "record": []}
+    result = None
+    for _ in range(_PAIRS * repeats):
+        for name, work in (("replay", lambda: replay(prepare_replay(bag, initial), bundle)), ("record", with_record)):
+            wall, cpu = time.perf_counter(), time.process_time()
+            outcome = work()
+            timed[name].append((time.perf_counter() - wall, time.process_time() - cpu))
+            result = outcome if name == "replay" else result
+    assert result is not None and result.final_state.value == "succeeded", result
+    replay_s, replay_cpu_s = (min(run[k] for run in timed["replay"]) for k in (0, 1))
+    record_s, record_cpu_s = (min(run[k] for run in timed["record"]) for k in (0, 1))
     ticks = len(result.t)
     timings = result.timings
     return {

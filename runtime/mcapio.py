@@ -89,6 +89,29 @@ def _parse(data: bytes | memoryview, opcode: int, body: int, end: int, found: Sc
         found.messages.append((cid, log_time, bytes(data[body + 22 : end])))
 
 
+_HEADER = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQ")
+
+
+def _parse_chunk(inner: bytes | memoryview, found: Scan) -> None:
+    """`_parse` of each complete record of a chunk; messages (nearly all of them) inline: a chunk
+    holds thousands, and a generator step and a call apiece were most of the reading."""
+    offset, end = 0, len(inner)
+    append, header, message = found.messages.append, _HEADER.unpack_from, _MESSAGE_HEAD.unpack_from
+    while offset + _RECORD_HEADER <= end:
+        opcode, length = header(inner, offset)
+        body = offset + _RECORD_HEADER
+        stop = body + length
+        if stop > end:
+            return
+        if opcode == MESSAGE:  # channel u16, sequence u32, log time u64, publish time u64, data
+            cid, _, log_time = message(inner, body)
+            append((cid, log_time, bytes(inner[body + 22 : stop])))
+        else:
+            _parse(inner, opcode, body, stop, found)
+        offset = stop
+
+
 def _chunk_records(
     data: bytes | memoryview, body: int, end: int, decompress: Decompress | None
 ) -> tuple[bytes | memoryview | None, str | None]:
@@ -127,8 +150,7 @@ def scan(data: bytes | memoryview, *, decompress: Decompress | None = None, read
             if inner is None:
                 found.stopped = why
                 return found
-            for record in records(inner, 0, len(inner)):
-                _parse(inner, *record, found)
+            _parse_chunk(inner, found)
         elif opcode in (FOOTER, DATA_END):
             found.valid_end = record_end
             found.complete = True

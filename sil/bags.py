@@ -515,13 +515,21 @@ def _mcap_footer_ok(path: Path) -> bool:
     return tail[:9] == b"\x02\x14\x00\x00\x00\x00\x00\x00\x00" and tail[-8:] == mcapio.MAGIC
 
 
+def _metadata(directory: Path) -> Any:
+    """metadata.yaml's tree, read with libyaml's safe loader where PyYAML has it (a tenth of the time);
+    raises OSError or yaml.YAMLError."""
+    import yaml
+
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    return yaml.load((directory / "metadata.yaml").read_text(encoding="utf-8"), Loader=loader)
+
+
 def _ros_distro(directory: Path) -> str | None:
     import yaml
 
     try:
-        tree = yaml.safe_load((directory / "metadata.yaml").read_text(encoding="utf-8"))
-        distro = tree["rosbag2_bagfile_information"].get("ros_distro")
-    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+        distro = _metadata(directory)["rosbag2_bagfile_information"].get("ros_distro")
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError, AttributeError):
         return None  # rosbags reports a bad metadata.yaml itself, with its reason
     return str(distro) if distro else None
 
@@ -531,9 +539,8 @@ def _metadata_count(directory: Path) -> int | None:
     import yaml
 
     try:
-        tree = yaml.safe_load((directory / "metadata.yaml").read_text(encoding="utf-8"))
-        count = tree["rosbag2_bagfile_information"]["message_count"]
-    except (OSError, yaml.YAMLError, KeyError, TypeError):
+        count = _metadata(directory)["rosbag2_bagfile_information"]["message_count"]
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
         return None
     return count if isinstance(count, int) and not isinstance(count, bool) else None
 
