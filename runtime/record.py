@@ -22,10 +22,10 @@ Topics, and exactly what each message holds:
   "to": null, "subtask": null, "reason": "record_closed", "detail": {"dropped": N,
   "written": {topic: count}}}`.
 - `/vcrl/diagnostics` (vcrl_msgs/msg/TickDiagnostics, defined in
-  `runtime.bagwriter.SCHEMAS`): one
-  per tick, the `runtime.loop.TickDiagnostics` the loop passed, plus `record_dropped`: the
-  number of messages this recorder had dropped when the call was made (queue
-  full), so a gap is visible where it happened, not only at the end. A typed
+  `runtime.bagwriter.SCHEMAS`): one per tick, the `runtime.loop.TickDiagnostics`
+  the loop passed, plus `record_dropped`: the number of messages this recorder
+  had dropped when the call was made (queue full), so a gap is visible where it
+  happened, not only at the end. A typed
   message, so Foxglove and PlotJuggler plot each field directly (the definition
   is in the bag), and packed with `struct` in a microsecond where a JSON object
   took ten. What does not apply is written as NaN (floats), -1 (indices), an
@@ -227,6 +227,8 @@ class FlightRecorder:
         if not self._opened:
             msg = f"{self.path}: the flight record is not open"
             raise RuntimeError(msg)
+        if self._closing:
+            return  # after close: ignored, as `_put` ignores it
         self._dropped += 1
         if self._accepting:
             self._accepting = False

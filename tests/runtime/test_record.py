@@ -150,6 +150,8 @@ def test_a_stamp_that_is_no_time_is_refused_not_raised(tmp_path: Path, stamp: fl
         getattr(recorder, call)(stamp, *args)
         summary = recorder.close()
         assert summary.dropped == 1 and summary.error is not None and "could not be written" in summary.error
+        getattr(recorder, call)(stamp, *args)  # after close: ignored, like any call then
+        assert recorder.dropped == 1 and recorder.close() == summary
 
 
 @pytest.mark.parametrize("background", [True, False])
