@@ -25,7 +25,7 @@ from vcrl.runtime.link import (
     load_signing_key,
 )
 from vcrl.runtime.signing import SignatureCheck
-from vcrl.runtime.telemetry import MonotonicClock
+from vcrl.runtime.telemetry import MonotonicClock, VehicleClock, lockstep_boot_ms
 from vcrl.runtime.transport import Endpoint, parse_url
 
 KEY = bytes(range(32))
@@ -180,8 +180,6 @@ def test_a_left_turn_stays_a_left_turn_end_to_end(listen: bool) -> None:
     import socket
 
     from vcrl.runtime.loop import LockstepLoop
-    from vcrl.runtime.telemetry import VehicleClock
-
     port = None
     if listen:
         probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -384,14 +382,18 @@ def test_udpin_and_tcp_transports_carry_telemetry_and_commands(transport: str) -
     autopilot.close()
 
 
-def test_timesync_requests_are_the_lockstep_clock_and_each_is_answered_after_its_tick(peer: AutopilotPeer) -> None:
-    from vcrl.runtime.telemetry import VehicleClock
 
+def _lockstep_link(peer: AutopilotPeer) -> tuple[VehicleClock, MavlinkLink]:
+    """A link on the vehicle's clock (its TIMESYNC requests are the beacons), open and heard by `peer`."""
     clock = VehicleClock()
     link = MavlinkLink(LinkConfig(url=peer.url), clock)
     link.on_time = clock.observe
     link.open()
     recv(peer, "HEARTBEAT")
+    return clock, link
+
+def test_timesync_requests_are_the_lockstep_clock_and_each_is_answered_after_its_tick(peer: AutopilotPeer) -> None:
+    clock, link = _lockstep_link(peer)
     peer.conn.mav.timesync_send(0, 1_250_000_000)  # a request: tc1 = 0, ts1 = the vehicle's time in ns
     wait_until(lambda: link.beacon() is not None, link)
     assert link.beacon() == pytest.approx(1.25) and clock.now() == pytest.approx(1.25)
@@ -413,13 +415,7 @@ def test_timesync_requests_are_the_lockstep_clock_and_each_is_answered_after_its
 
 def test_a_lockstep_command_stamped_with_its_beacon_is_the_answer_and_a_tick_without_one_is_answered(
         peer: AutopilotPeer) -> None:
-    from vcrl.runtime.telemetry import VehicleClock, lockstep_boot_ms
-
-    clock = VehicleClock()
-    link = MavlinkLink(LinkConfig(url=peer.url), clock)
-    link.on_time = clock.observe
-    link.open()
-    recv(peer, "HEARTBEAT")
+    clock, link = _lockstep_link(peer)
     peer.conn.mav.timesync_send(0, 1_262_500_000)
     wait_until(lambda: link.beacon() is not None, link)
     link.send(clock.now(), 0.5, 0.0)
@@ -440,8 +436,6 @@ def test_a_lockstep_command_stamped_with_its_beacon_is_the_answer_and_a_tick_wit
 def test_lockstep_boot_ms_is_the_stamp_of_a_command_sent_at_the_beacons_time() -> None:
     """The vehicle reads the tick's answer from the command's time_boot_ms: the helper must give the
     link's own stamp (its clock since open, at the beacon's time) for every control rate's beacons."""
-    from vcrl.runtime.telemetry import VehicleClock, lockstep_boot_ms
-
     for hz in (80, 50, 60, 100, 240):
         clock = VehicleClock()
         link = MavlinkLink(LinkConfig(url="udpout:127.0.0.1:9"), clock)
@@ -453,13 +447,7 @@ def test_lockstep_boot_ms_is_the_stamp_of_a_command_sent_at_the_beacons_time() -
 
 
 def test_an_answer_at_time_zero_is_not_mistaken_for_a_request(peer: AutopilotPeer) -> None:
-    from vcrl.runtime.telemetry import VehicleClock
-
-    clock = VehicleClock()
-    link = MavlinkLink(LinkConfig(url=peer.url), clock)
-    link.on_time = clock.observe
-    link.open()
-    recv(peer, "HEARTBEAT")
+    _, link = _lockstep_link(peer)
     peer.conn.mav.timesync_send(0, 0)
     wait_until(lambda: link.beacon() is not None, link)
     link.tick_done()
