@@ -43,6 +43,7 @@ reply to its sender): `{"op": "status"}`, `{"op": "fault", "kind": ..., "at": ..
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import random
@@ -262,6 +263,8 @@ class Vehicle:
         self._held: list[tuple[bytes, tuple[str, int]]] = []
         self._ahead = False
         """This step's physics already ran (while the daemon computed its tick): the world is a step on."""
+        self._seen_ahead: _Seen | None = None
+        """What that step read of the world before its physics ran ahead."""
         self._outbox: list[bytes] = []
         """Locked, a period's telemetry goes out just before the next beacon, each frame its own datagram:
         the daemon's clock stands still until that beacon, so it stamps them as it would have on the
@@ -411,6 +414,14 @@ class Vehicle:
         }
 
     # -- one step ------------------------------------------------------------------------
+    def _step_ahead(self, logging: bool) -> None:
+        """While the daemon computes its tick: this step's physics, which the tick cannot change
+        without a loop pass (the wheels keep the last pass's targets), after reading what the step
+        reads of the world before it."""
+        self._seen_ahead = self._look(logging)
+        self.world.step()
+        self._ahead = True
+
     def step(self) -> None:
         """One physics step with everything around it, at vehicle time `world.time`."""
         t = self.world.time
@@ -419,18 +430,8 @@ class Vehicle:
         beacon = self._steps_per_tick is not None and self.world.steps % self._steps_per_tick == 0
         looping = self._loop_period is None or t >= self._next_loop - 1e-9
         logging = t >= self._next_truth - 1e-9
-        seen: _Seen | None = None
-
-        def ahead() -> None:
-            # While the daemon computes its tick: this step's physics, which the tick cannot change
-            # without a loop pass (the wheels keep the last pass's targets), after reading what the
-            # step reads of the world before it.
-            nonlocal seen
-            seen = self._look(logging)
-            self.world.step()
-            self._ahead = True
-
-        answered = beacon and self._lockstep(t, None if looping else ahead)
+        answered = beacon and self._lockstep(t, None if looping else functools.partial(self._step_ahead, logging))
+        seen, self._seen_ahead = self._seen_ahead, None
         wall = time.time()
         if self._control is not None and (beacon or not self._locked):
             # Before the fault board: a fault asked for now starts in this very step. Locked, the
