@@ -228,6 +228,14 @@ def _command_times(
     return _relative_seconds(commands.log_ns + offset, origin_ns)
 
 
+def _not_a_tick(bag: Any, n: int, got: str) -> ReplayError:
+    msg = (
+        f"{bag.path}: {DIAGNOSTICS_TOPIC} message {n}: expected a JSON object with state, subtask, obs and "
+        f"command (runtime.record.DIAGNOSTICS_FIELDS), got {got[:120]!r}"
+    )
+    return ReplayError(msg)
+
+
 def _diagnostics(bag: Any, msgtype: str) -> list[tuple[int, Any]]:
     """(log time ns, values) of the record's ticks: TickDiagnostics, or JSON text in older records."""
     rows: list[tuple[int, Any]] = []
@@ -243,11 +251,7 @@ def _diagnostics(bag: Any, msgtype: str) -> list[tuple[int, Any]]:
         try:
             rows.append((row.log_ns, json.loads(row.data)))
         except json.JSONDecodeError as exc:
-            msg = (
-                f"{bag.path}: {DIAGNOSTICS_TOPIC} message {n}: expected a JSON object with state, subtask, obs and "
-                f"command (runtime.record.DIAGNOSTICS_FIELDS), got {row.data[:120]!r}"
-            )
-            raise ReplayError(msg) from exc
+            raise _not_a_tick(bag, n, row.data) from exc
     return rows
 
 
@@ -276,11 +280,7 @@ def _recorded_ticks(bag: Any, origin_ns: int) -> RecordedTicks | None:
                 raise TypeError(odom)
             used.append(odom)
         except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
-            msg = (
-                f"{bag.path}: {DIAGNOSTICS_TOPIC} message {n}: expected a JSON object with state, subtask, obs and "
-                f"command (runtime.record.DIAGNOSTICS_FIELDS), got {str(values)[:120]!r}"
-            )
-            raise ReplayError(msg) from exc
+            raise _not_a_tick(bag, n, str(values)) from exc
         states.append(str(state))
         subtasks.append(None if subtask is None else str(subtask))
     events: list[tuple[float, str, str]] = []
