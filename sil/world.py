@@ -19,17 +19,26 @@ Choices made for physical meaning (see docs/sil-vehicle.md):
   two bodies' coefficients at a contact, so the wheel-ground contact gets the
   patch's coefficient exactly, wheel by wheel, with exact (also concave) patch
   boundaries and no step in the ground for a wheel to bump over.
-- Links of the URDF without inertial data (base_footprint, imu, plates, bumpers)
-  get 1 kg and 1 kg m^2 from the importer, which would triple the robot's yaw
-  inertia; they are made negligible so the chassis and wheels carry the mass.
+- The Husky is loaded as one rigid chassis and its four wheels (`rigid_husky_urdf`).
+  The URDF's other links (base_footprint, imu, top plate, user rail, bumpers) have
+  no mass, no collision shape and fixed joints: they are frames and visuals only.
+  Kept, Bullet would give each 1 kg and 1 kg m^2 (tripling the yaw inertia) and
+  carry them through every step. Dropped, a step costs about 12% less and the
+  robot drives where the whole model does, to within what a 1 g change to one of
+  those links moves the whole model (a few cm and mrad over 10 s of skid-steer: the
+  four-wheel contact forces are that sensitive at Bullet's 50 solver iterations;
+  tested beside the whole model).
 """
 
 from __future__ import annotations
 
 import math
 import os
+import tempfile
+import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import NamedTuple
 
 from vcrl.core.mission import MissionFile, Obstacle, Pose
@@ -42,14 +51,8 @@ GROUND_FRICTION = 1.0
 WHEEL_TORQUE_MAX = 50.0
 """Torque limit of each wheel motor (N m). The real Husky tops out near 1 m/s; the
 missions ask up to 2 m/s and tight skid-steer turns, which need about this much."""
-_MASSLESS_LINKS = (
-    "base_footprint",
-    "imu_link",
-    "top_plate_link",
-    "user_rail_link",
-    "front_bumper_link",
-    "rear_bumper_link",
-)
+HUSKY_URDF = "husky/husky.urdf"
+"""pybullet_data's Husky, the source of `rigid_husky_urdf`."""
 CONTACT_REACH = 2.0
 """How far (m) from the robot's base origin any part of the Husky (about 1 x 0.7 m) could touch an
 obstacle: farther from every obstacle's bounding box, the contact query is skipped."""
@@ -79,6 +82,58 @@ class TrueState(NamedTuple):
     """Yaw rate about z up, positive turning left (rad/s)."""
     roll_rate: float
     pitch_rate: float
+
+
+class RigidHusky(NamedTuple):
+    """The Husky as one rigid chassis with four wheels (`rigid_husky_urdf`)."""
+
+    urdf: str
+    """The URDF text: the chassis link as the root, the wheels and their joints, no visuals."""
+    chassis_height: float
+    """Height of the chassis link's origin over base_footprint's (m): the robot's pose is the footprint's."""
+
+
+def rigid_husky_urdf(source: Path) -> RigidHusky:
+    """The Husky URDF `source` less its frame-only links: those with neither an inertial nor a collision
+    element, each on a fixed joint (base_footprint, the root, under the chassis; imu, plates and bumpers
+    on it). The chassis becomes the root. Visuals go too: a DIRECT client renders nothing."""
+    try:
+        robot = ET.parse(source).getroot()
+    except (OSError, ET.ParseError) as exc:
+        msg = f"{source}: cannot read the Husky URDF: {exc}"
+        raise SilError(msg) from exc
+    links = {link.get("name"): link for link in robot.findall("link")}
+    frame_only = {name for name, link in links.items() if link.find("inertial") is None and link.find("collision") is None}
+    chassis_height = None
+    for joint in robot.findall("joint"):
+        parent, child = joint.find("parent"), joint.find("child")
+        ends = (None if parent is None else parent.get("link"), None if child is None else child.get("link"))
+        if not frame_only.intersection(ends):
+            continue
+        if joint.get("type") != "fixed":
+            msg = f"{source}: joint {joint.get('name')!r}: expected a fixed joint to the frame-only link, found {joint.get('type')!r}"
+            raise SilError(msg)
+        if ends[0] in frame_only:  # the root's joint to the chassis
+            origin = joint.find("origin")
+            xyz = [float(v) for v in (origin.get("xyz", "0 0 0") if origin is not None else "0 0 0").split()]
+            rpy = [float(v) for v in (origin.get("rpy", "0 0 0") if origin is not None else "0 0 0").split()]
+            if xyz[:2] != [0.0, 0.0] or any(rpy):
+                msg = f"{source}: joint {joint.get('name')!r}: expected the chassis straight above the footprint, found xyz {xyz} rpy {rpy}"
+                raise SilError(msg)
+            chassis_height = xyz[2]
+        robot.remove(joint)
+    if chassis_height is None:
+        msg = f"{source}: expected a frame-only root link (base_footprint) on a fixed joint to the chassis, found none"
+        raise SilError(msg)
+    for name in frame_only:
+        robot.remove(links[name])
+    for element in list(robot):
+        if element.tag not in ("link", "joint"):
+            robot.remove(element)  # gazebo, transmission, materials
+    for link in robot.findall("link"):
+        for visual in link.findall("visual"):
+            link.remove(visual)
+    return RigidHusky(ET.tostring(robot, encoding="unicode"), chassis_height)
 
 
 @contextmanager
@@ -145,19 +200,28 @@ class World:
                 for body in self._add_obstacle(obstacle):
                     self.obstacle_names[body] = obstacle.name
             orientation = c.getQuaternionFromEuler((0.0, 0.0, spawn.psi))
-            self.robot = c.loadURDF(
-                "husky/husky.urdf",
-                (spawn.x, spawn.y, 0.0),
-                orientation,
-                flags=pybullet.URDF_USE_IMPLICIT_CYLINDER,
-            )
+            husky = rigid_husky_urdf(Path(pybullet_data.getDataPath()) / HUSKY_URDF)
+            with tempfile.TemporaryDirectory(prefix="vcrl-husky-") as scratch:
+                urdf = Path(scratch) / "husky.urdf"
+                urdf.write_text(husky.urdf)
+                # The position is the root link's, the chassis: the footprint's plus the chassis height.
+                self.robot = c.loadURDF(
+                    str(urdf),
+                    (spawn.x, spawn.y, husky.chassis_height),
+                    orientation,
+                    flags=pybullet.URDF_USE_IMPLICIT_CYLINDER,
+                )
         self.dt = 1.0 / physics_hz
         self.physics_hz = physics_hz
         self.wheel_torque_max = wheel_torque_max
+        # pybullet reports the base's pose and velocity at its centre of mass; the robot's are its footprint's.
+        com, com_orientation = c.getDynamicsInfo(self.robot, -1)[3:5]
+        if tuple(com_orientation) != (0.0, 0.0, 0.0, 1.0):
+            msg = f"{HUSKY_URDF}: expected the chassis's inertial frame unrotated, found quaternion {com_orientation}"
+            raise SilError(msg)
+        self._footprint_to_com = (com[0], com[1], com[2] + husky.chassis_height)
+        """The centre of mass from the footprint, in the chassis frame (m)."""
         links = {c.getJointInfo(self.robot, j)[12].decode(): j for j in range(c.getNumJoints(self.robot))}
-        links[c.getBodyInfo(self.robot)[0].decode()] = -1
-        for name in _MASSLESS_LINKS:
-            c.changeDynamics(self.robot, links[name], mass=1e-3, localInertiaDiagonal=(1e-6, 1e-6, 1e-6))
         self._left = [links[n] for n in _LEFT_WHEELS]
         self._right = [links[n] for n in _RIGHT_WHEELS]
         self._wheels = self._left + self._right
@@ -241,10 +305,20 @@ class World:
         """Effective wheel-ground friction of each wheel (front-left, rear-left, front-right, rear-right)."""
         return tuple(self._wheel_friction[j] for j in self._wheels)
 
+    def _com_offset(self, q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+        """The centre of mass from the footprint in the site frame, at attitude q (m)."""
+        r = self._pb.getMatrixFromQuaternion(q)
+        ox, oy, oz = self._footprint_to_com
+        return (r[0] * ox + r[1] * oy + r[2] * oz, r[3] * ox + r[4] * oy + r[5] * oz, r[6] * ox + r[7] * oy + r[8] * oz)
+
     def state(self) -> TrueState:
         pb, cid = self._pb, self._cid
-        (x, y, z), q = pb.getBasePositionAndOrientation(self.robot, physicsClientId=cid)
-        (vx, vy, _), (wx, wy, wz) = pb.getBaseVelocity(self.robot, physicsClientId=cid)
+        (cx, cy, cz), q = pb.getBasePositionAndOrientation(self.robot, physicsClientId=cid)
+        (cvx, cvy, _), (wx, wy, wz) = pb.getBaseVelocity(self.robot, physicsClientId=cid)
+        ox, oy, oz = self._com_offset(q)
+        x, y, z = cx - ox, cy - oy, cz - oz
+        # The footprint's velocity: the centre of mass's less the rotation's share, w x offset.
+        vx, vy = cvx - (wy * oz - wz * oy), cvy - (wz * ox - wx * oz)
         roll, pitch, _ = pb.getEulerFromQuaternion(q)
         psi = _yaw_of(q)
         cos_psi, sin_psi = math.cos(psi), math.sin(psi)
@@ -267,8 +341,9 @@ class World:
 
     def position(self) -> tuple[float, float]:
         """The robot's (x, y) in the site frame (m): the one per-step read besides the contacts."""
-        (x, y, _), _ = self._pb.getBasePositionAndOrientation(self.robot, physicsClientId=self._cid)
-        return x, y
+        (cx, cy, _), q = self._pb.getBasePositionAndOrientation(self.robot, physicsClientId=self._cid)
+        ox, oy, _ = self._com_offset(q)
+        return cx - ox, cy - oy
 
     def contacts(self, x: float | None = None, y: float | None = None) -> tuple[str, ...]:
         """Names of the obstacles the robot touches now (sorted, unique); given the robot's (x, y), none

@@ -21,7 +21,15 @@ from vcrl.sil.errors import SilError
 from vcrl.sil.estimator import NO_NOISE, Estimate, Estimator, NoiseSpec, parse_noise
 from vcrl.sil.faults import FaultBoard, TelemetryState, parse_fault
 from vcrl.sil.netem import DelayLine, Impairment, parse_pair
-from vcrl.sil.world import TrueState, World, check_spawn
+from vcrl.sil.world import (
+    GROUND_FRICTION,
+    HUSKY_URDF,
+    WHEEL_TORQUE_MAX,
+    TrueState,
+    World,
+    check_spawn,
+    rigid_husky_urdf,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.timeout(60)
@@ -287,6 +295,109 @@ def test_world_reads_the_husky_and_spawns_where_told() -> None:
         assert abs(s.v) < 0.01 and world.contacts() == ()
     finally:
         world.close()
+
+
+FRAME_ONLY_LINKS = ("base_footprint", "imu_link", "top_plate_link", "user_rail_link", "front_bumper_link",
+                    "rear_bumper_link")
+SKID_PATTERN = ((8.0, 6.0, 4.0), (5.0, 9.0, 4.0), (-4.0, 4.0, 2.0))
+"""(left, right wheel speed in rad/s, seconds): an arc each way, then a turn on the spot."""
+
+
+def _drive_full_husky(start: tuple[float, float, float], frame_links_kg: float) -> list[tuple[float, ...]]:
+    """The importer's whole Husky, every URDF link kept, each frame-only link (base_footprint, the base,
+    included) given `frame_links_kg` and as many kg m^2, driven through SKID_PATTERN: the footprint's
+    (x, y, psi, vx, vy, omega) at the end of each part."""
+    import pybullet
+    import pybullet_data
+
+    c = pybullet.connect(pybullet.DIRECT)
+    try:
+        pybullet.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        pybullet.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
+        pybullet.setTimeStep(1.0 / 240.0, physicsClientId=c)
+        pybullet.setPhysicsEngineParameter(enableConeFriction=0, physicsClientId=c)
+        ground = pybullet.loadURDF("plane.urdf", physicsClientId=c)
+        pybullet.changeDynamics(ground, -1, lateralFriction=GROUND_FRICTION, physicsClientId=c)
+        x, y, psi = start
+        body = pybullet.loadURDF(HUSKY_URDF, (x, y, 0.0), pybullet.getQuaternionFromEuler((0.0, 0.0, psi)),
+                                 flags=pybullet.URDF_USE_IMPLICIT_CYLINDER, physicsClientId=c)
+        links = {pybullet.getJointInfo(body, j, physicsClientId=c)[12].decode(): j
+                 for j in range(pybullet.getNumJoints(body, physicsClientId=c))}
+        links["base_footprint"] = -1
+        for name in FRAME_ONLY_LINKS:
+            pybullet.changeDynamics(body, links[name], mass=frame_links_kg, localInertiaDiagonal=(frame_links_kg,) * 3,
+                                    physicsClientId=c)
+        wheels = [links[n] for n in ("front_left_wheel_link", "rear_left_wheel_link", "front_right_wheel_link",
+                                     "rear_right_wheel_link")]
+        out = []
+        for left, right, seconds in SKID_PATTERN:
+            pybullet.setJointMotorControlArray(body, wheels, pybullet.VELOCITY_CONTROL,
+                                               targetVelocities=(left, left, right, right),
+                                               forces=(WHEEL_TORQUE_MAX,) * 4, physicsClientId=c)
+            for _ in range(round(seconds * 240)):
+                pybullet.stepSimulation(physicsClientId=c)
+            # base_footprint is the base, its inertial frame its own: the base's pose is the footprint's.
+            (x, y, _), q = pybullet.getBasePositionAndOrientation(body, physicsClientId=c)
+            (vx, vy, _), (_, _, wz) = pybullet.getBaseVelocity(body, physicsClientId=c)
+            out.append((x, y, pybullet.getEulerFromQuaternion(q)[2], vx, vy, wz))
+        return out
+    finally:
+        pybullet.disconnect(c)
+
+
+@pytest.mark.parametrize("start", [(1.0, -2.0, 0.3), (-3.0, 4.0, 2.0)])
+def test_the_rigid_husky_drives_the_path_of_the_full_one(start: tuple[float, float, float]) -> None:
+    """World drops the URDF's frame-only links (no mass, no collision, fixed joints), which changes no physics:
+    it drives the pattern where the importer's whole Husky does (frame-only links at 1 g: negligible, as they
+    are), to within what a 1 g change to one of those links moves the whole one (measured from three starts:
+    up to 20 mm and 56 mrad over these 10 s; Bullet's 50 solver iterations leave four-wheel contact forces that
+    sensitive). The
+    importer's own 1 kg defaults, kept, land 0.1 to 0.4 m and 0.06 to 0.2 rad away: the tolerance tells them apart.
+    Also: World's pose and velocity are the footprint's, not the centre of mass's (8.7 cm behind it)."""
+    world = World(_mission(buildings=[], barricades=[], ground_patches=[]), pose(*start))
+    rigid = []
+    try:
+        for left, right, seconds in SKID_PATTERN:
+            world.set_wheel_speeds(left, right)
+            for _ in range(round(seconds * 240)):
+                world.step()
+            s = world.state()
+            assert world.position() == pytest.approx((s.x, s.y), abs=1e-12)
+            rigid.append((s.x, s.y, s.psi, s.vx, s.vy, s.omega))
+    finally:
+        world.close()
+
+    def within(model: list[tuple[float, ...]]) -> bool:
+        return all(
+            math.hypot(a[0] - b[0], a[1] - b[1]) <= 0.05 and abs(a[2] - b[2]) <= 0.06
+            and math.hypot(a[3] - b[3], a[4] - b[4]) <= 0.1 and abs(a[5] - b[5]) <= 0.1
+            for a, b in zip(model, rigid, strict=True)
+        )
+
+    full = _drive_full_husky(start, 1e-3)
+    assert math.hypot(full[1][0] - start[0], full[1][1] - start[1]) > 5.0, "the pattern drove somewhere"
+    assert within(full), f"rigid {rigid} against the whole Husky's {full}"
+    assert not within(_drive_full_husky(start, 1.0)), "the importer's 1 kg frame links are told apart"
+
+
+def test_rigid_husky_urdf_keeps_the_chassis_and_wheels_only(tmp_path: Path) -> None:
+    import xml.etree.ElementTree as ET
+
+    import pybullet_data
+
+    husky = rigid_husky_urdf(Path(pybullet_data.getDataPath()) / HUSKY_URDF)
+    robot = ET.fromstring(husky.urdf)
+    assert sorted(link.get("name") for link in robot.findall("link")) == [
+        "base_link", "front_left_wheel_link", "front_right_wheel_link", "rear_left_wheel_link", "rear_right_wheel_link"]
+    assert {joint.get("type") for joint in robot.findall("joint")} == {"continuous"}
+    assert not robot.findall(".//visual") and husky.chassis_height == pytest.approx(0.14493)
+    broken = tmp_path / "husky.urdf"
+    broken.write_text((Path(pybullet_data.getDataPath()) / HUSKY_URDF).read_text().replace(
+        '<joint name="chassis_joint" type="fixed">', '<joint name="chassis_joint" type="revolute">'))
+    with pytest.raises(SilError, match=r"husky\.urdf: joint 'chassis_joint': expected a fixed joint .* found 'revolute'"):
+        rigid_husky_urdf(broken)
+    with pytest.raises(SilError, match=r"nowhere\.urdf: cannot read the Husky URDF"):
+        rigid_husky_urdf(tmp_path / "nowhere.urdf")
 
 
 def test_world_builds_boxes_convex_and_concave_obstacles() -> None:
