@@ -12,9 +12,11 @@ rosbags; it is salvaged here record by record up to the last complete chunk, wit
 warning, so a flight record that ended abruptly still replays up to where it ends.
 
 A complete single-file MCAP bag of up to `FAST_MCAP_MAX_BYTES` is read in one pass from
-memory with `runtime.mcapio` (rosbags still opens it, for its topics and types), in the order
-rosbags reads it; Odometry is decoded for all messages at once with numpy when they share one
-layout.
+memory with `runtime.mcapio` instead, in the order rosbags reads it, with the type store rosbags
+would build from the definitions it embeds: opening it takes half the time. Only a bag whose file,
+metadata.yaml (when there is one) and records agree in every point rosbags checks is read so;
+anything else goes to rosbags, which reports it. Odometry is decoded for all messages at once
+with numpy when they share one layout.
 
 Messages come out as columnar tracks (`OdometryTrack`, `CommandTrack`) in bag order
 with both clocks kept: the header stamp and the log (receive) time, in integer ns.
@@ -24,7 +26,9 @@ Every failure of the bag libraries is reported as one `BagError` naming the file
 
 from __future__ import annotations
 
+import collections
 import math
+import operator
 import struct
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -251,6 +255,8 @@ class _Storage:
     warnings: list[str]
     ros1: bool
     """ROS 1 serialization (else CDR)."""
+    diagnosis: str | None = None
+    """For an MCAP file cut short: what was read and what was cut, one line (without the file name)."""
 
     def raw(self, topics: Sequence[str]) -> Iterator[tuple[str, int, bytes]]:
         """(topic, log time ns, serialized message), in log-time order."""
@@ -289,7 +295,7 @@ class Bag:
 
     @property
     def truncated(self) -> bool:
-        return isinstance(self._storage, _SalvagedMcap)
+        return self._storage.diagnosis is not None
 
     def topics_of_type(self, *msgtypes: str) -> list[Topic]:
         return [t for t in self.topics.values() if t.msgtype in msgtypes]
@@ -298,7 +304,7 @@ class Bag:
         listing = "topics: " + ", ".join(
             f"{t.name} ({t.msgtype})" for t in sorted(self.topics.values(), key=lambda t: t.name)
         ) if self.topics else "the bag has no topics"
-        if isinstance(self._storage, _SalvagedMcap):
+        if self._storage.diagnosis is not None:
             listing += f"; {self._storage.diagnosis}"
         return listing
 
@@ -561,8 +567,10 @@ def _digest(typestore: Any, msgtype: str, *, ros1: bool) -> str | None:
         return None
 
 
+ROSBAG2_VERSION_MAX = 9
+"""The newest metadata.yaml version rosbags reads (a newer one goes to rosbags, which refuses it)."""
 FAST_MCAP_MAX_BYTES = 64 << 20
-"""A complete single-file MCAP bag up to this size is read in one pass from memory (`_RosbagsStorage.raw`)."""
+"""A complete single-file MCAP bag up to this size is read in one pass from memory (`_ScannedMcap`)."""
 
 
 class _RosbagsStorage(_Storage):
@@ -576,48 +584,11 @@ class _RosbagsStorage(_Storage):
         self.topics = {
             name: Topic(name, info.msgtype or "", info.msgcount) for name, info in self._reader.topics.items()
         }
-        files = _storage_files(path) if path.is_dir() else [path]
-        one_mcap = bag_format == "ros2-mcap" and len(files) == 1 and files[0].stat().st_size <= FAST_MCAP_MAX_BYTES
-        self._mcap: Path | None = files[0] if one_mcap else None
-        self._scan: mcapio.Scan | None = None
 
     def raw(self, topics: Sequence[str]) -> Iterator[tuple[str, int, bytes]]:
-        fast = self._scanned(topics)
-        if fast is not None:
-            yield from fast
-            return
         connections = [c for c in self._reader.connections if c.topic in topics]
         for connection, log_ns, raw in self._reader.messages(connections=connections):
             yield connection.topic, log_ns, raw
-
-    def _scanned(self, topics: Sequence[str]) -> list[tuple[str, int, bytes]] | None:
-        """The topics' messages of a small single-file MCAP bag, read with `runtime.mcapio` (a few
-        times faster than rosbags' reader, message by message through BytesIO); None to use rosbags.
-
-        The order is rosbags': stable by log time over the file's order (it sorts each chunk
-        and merges the chunks, earlier chunk first on a tie). Only a file whose data section
-        reads to its end, and whose messages per topic are as many as the bag's summary
-        says, is read this way; anything else goes to rosbags, which reports it.
-        """
-        if self._mcap is None:
-            return None
-        if self._scan is None:
-            from rosbags.rosbag2.storage_mcap import decompress
-
-            found = mcapio.scan(memoryview(self._mcap.read_bytes()), decompress=decompress)
-            if not found.complete or found.stopped is not None:
-                self._mcap = None
-                return None
-            self._scan = found
-        channels = {cid: topic for cid, (topic, _, _) in self._scan.channels.items() if topic in topics}
-        selected = [(channels[cid], log_ns, raw) for cid, log_ns, raw in self._scan.messages if cid in channels]
-        counts = dict.fromkeys(channels.values(), 0)
-        for topic, _, _ in selected:
-            counts[topic] += 1
-        if any(topic not in self.topics or self.topics[topic].count != n for topic, n in counts.items()):
-            return None
-        selected.sort(key=lambda m: m[1])
-        return selected
 
     def definition_digest(self, msgtype: str) -> str | None:
         return _digest(self._reader.typestore, msgtype, ros1=self.ros1)
@@ -634,59 +605,116 @@ class _RosbagsStorage(_Storage):
         self._reader.close()
 
 
-@dataclass(frozen=True)
-class _Channel:
-    topic: str
-    msgtype: str
+class _ScannedMcap(_Storage):
+    """An MCAP file's messages, read in one pass with `runtime.mcapio` (no rosbags reader).
 
-
-class _SalvagedMcap(_Storage):
-    """The readable records of an MCAP file that was cut short (no footer, no summary).
-
-    Reads records (`runtime.mcapio.scan`) up to the first one that does not fit,
-    and on into a chunk that was cut short, to the last message whole in the file;
-    what the writer still held in memory is lost. The warning says what was read and
-    what was cut.
+    `complete` builds it for a whole single-file bag, or declines; `salvaged` for a file cut short (no
+    footer, no summary): read up to the first record that does not fit and on into a chunk cut short,
+    to the last message whole in the file (what the writer still held in memory is lost), with a
+    `diagnosis` that is also the warning. Messages come in rosbags' order: stable by log time over the
+    file's order (it sorts each chunk and merges the chunks, earlier chunk first on a tie).
     """
 
-    def __init__(self, path: Path, expected: int | None = None) -> None:
+    def __init__(self, found: mcapio.Scan, typestore: Any, diagnosis: str | None = None,
+                 warnings: Sequence[str] = ()) -> None:
+        self._topic_of = {cid: topic for cid, (topic, sid, _) in found.channels.items() if sid in found.schemas}
+        self._typestore = typestore
+        self.ros1 = False
+        self._messages = sorted(found.messages, key=operator.itemgetter(1))
+        self._counts = counts = collections.Counter(map(operator.itemgetter(0), self._messages))
+        """Messages per channel id."""
+        self.topics = {}
+        for channel_id, topic in self._topic_of.items():
+            known = self.topics.get(topic)
+            count = counts.get(channel_id, 0) + (known.count if known else 0)
+            msgtype = found.schemas[found.channels[channel_id][1]][0]
+            self.topics[topic] = Topic(topic, msgtype, count)
+        self.diagnosis = diagnosis
+        self.warnings = list(warnings)
+
+    @classmethod
+    def salvaged(cls, path: Path, expected: int | None = None) -> _ScannedMcap:
+        """The readable part of the cut file `path` (`expected`: the message count metadata.yaml lists)."""
         from rosbags.rosbag2.storage_mcap import decompress
         from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
         data = path.read_bytes()
         found = mcapio.scan(data, decompress=decompress, read_cut_chunk=True)
-        self._channels: dict[int, _Channel] = {}
-        for channel_id, (topic, schema_id, _) in found.channels.items():
-            schema = found.schemas.get(schema_id)
-            if schema is not None:
-                self._channels[channel_id] = _Channel(topic, schema[0])
         types: dict[str, Any] = {}
         for name, encoding, text in found.schemas.values():
             if encoding == "ros2msg":
                 types.update(get_types_from_msg(text, name))
             elif encoding == "ros2idl":
                 types.update(get_types_from_idl(text))
-        self._typestore = get_typestore(Stores.EMPTY)
-        self._typestore.register(types)
-        self.ros1 = False
-        self._messages = sorted(found.messages, key=lambda m: m[1])
-        counts: dict[int, int] = {}
-        for channel_id, _, _ in self._messages:
-            counts[channel_id] = counts.get(channel_id, 0) + 1
-        self.topics = {}
-        for channel_id, channel in self._channels.items():
-            known = self.topics.get(channel.topic)
-            count = counts.get(channel_id, 0) + (known.count if known else 0)
-            self.topics[channel.topic] = Topic(channel.topic, channel.msgtype, count)
-        self.diagnosis = _salvage_diagnosis(len(data), found, self._messages, expected)
-        """What was read and what was cut, one line (without the file name)."""
-        self.warnings = [f"{path}: {self.diagnosis}"]
+        typestore = get_typestore(Stores.EMPTY)
+        typestore.register(types)
+        storage = cls(found, typestore)
+        diagnosis = _salvage_diagnosis(len(data), found, storage._messages, expected)
+        storage.diagnosis, storage.warnings = diagnosis, [f"{path}: {diagnosis}"]
+        return storage
+
+    @classmethod
+    def complete(cls, target: Path, file: Path) -> _ScannedMcap | None:
+        """The whole bag `target` (its directory, or the file itself) whose one storage file is `file`;
+        None when rosbags should read it: a larger file, records that end early or that it would read
+        differently (a channel or message without its schema or channel, a definition that is not a
+        .msg text, another encoding), or a metadata.yaml that disagrees with the file in any point
+        rosbags checks (files, storage, counts, types, definition hashes)."""
+        from rosbags.rosbag2.storage_mcap import decompress
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        if file.stat().st_size > FAST_MCAP_MAX_BYTES:
+            return None
+        found = mcapio.scan(memoryview(file.read_bytes()), decompress=decompress)
+        channels, schemas = found.channels, found.schemas
+        if (not found.complete or found.stopped is not None
+                or any(sid not in schemas or encoding != "cdr" for _, sid, encoding in channels.values())
+                or any(encoding != "ros2msg" or not text for _, encoding, text in schemas.values())):
+            return None
+        types: dict[str, Any] = {}
+        for name, _, text in schemas.values():
+            types.update(get_types_from_msg(text, name))
+        typestore = get_typestore(Stores.EMPTY)
+        typestore.register(types)
+        storage = cls(found, typestore)
+        if not storage._counts.keys() <= channels.keys():
+            return None  # a message on a channel the file never declares
+        if target.is_dir() and not storage._agrees_with_metadata(target, file):
+            return None
+        return storage
+
+    def _agrees_with_metadata(self, directory: Path, file: Path) -> bool:
+        """metadata.yaml lists this one file in MCAP storage, and this file's topics with their types,
+        counts and (where given) definition hashes."""
+        import yaml
+
+        try:
+            info = _metadata(directory)["rosbag2_bagfile_information"]
+            version, listed = info["version"], info["topics_with_message_count"]
+            if (not isinstance(version, int) or not 1 <= version <= ROSBAG2_VERSION_MAX or info["storage_identifier"] != "mcap"
+                    or info.get("relative_file_paths") != [file.name] or info.get("compression_mode") not in (None, "")
+                    or info["message_count"] != sum(t.count for t in self.topics.values())):
+                return False
+            seen: dict[str, int] = {}
+            for entry in listed:
+                meta = entry["topic_metadata"]
+                topic = self.topics.get(meta["name"])
+                if topic is None or meta["type"] != topic.msgtype or meta.get("serialization_format", "cdr") != "cdr":
+                    return False
+                seen[topic.name] = seen.get(topic.name, 0) + int(entry["message_count"])
+                digest = meta.get("type_description_hash")
+                if digest and digest != _digest(self._typestore, topic.msgtype, ros1=False):
+                    return False
+        except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError):
+            return False
+        return seen == {name: topic.count for name, topic in self.topics.items()}
 
     def raw(self, topics: Sequence[str]) -> Iterator[tuple[str, int, bytes]]:
-        wanted = {cid for cid, ch in self._channels.items() if ch.topic in topics}
+        topic_of = self._topic_of
+        wanted = {cid for cid, topic in topic_of.items() if topic in topics}
         for channel_id, log_ns, raw in self._messages:
             if channel_id in wanted:
-                yield self._channels[channel_id].topic, log_ns, raw
+                yield topic_of[channel_id], log_ns, raw
 
     def definition_digest(self, msgtype: str) -> str | None:
         return _digest(self._typestore, msgtype, ros1=False)
@@ -764,7 +792,7 @@ def open_bag(path: str | Path) -> Bag:
             raise BagError(msg)
         try:
             expected = _metadata_count(path) if path.is_dir() and (path / "metadata.yaml").is_file() else None
-            storage = _SalvagedMcap(cut_short[0], expected)
+            storage = _ScannedMcap.salvaged(cut_short[0], expected)
         except (struct.error, UnicodeDecodeError, ValueError) as exc:
             msg = f"{cut_short[0]}: damaged MCAP: {_reason(exc)}"
             raise BagError(msg) from exc
@@ -774,7 +802,11 @@ def open_bag(path: str | Path) -> Bag:
             raise BagError(msg) from exc
     else:
         try:
-            storage = _RosbagsStorage(target, bag_format, distro)
+            scanned = _ScannedMcap.complete(target, mcap_files[0]) if len(candidates) == 1 and mcap_files else None
+        except Exception:  # a file rosbags may read, or fail to read with its own reason
+            scanned = None
+        try:
+            storage = scanned if scanned is not None else _RosbagsStorage(target, bag_format, distro)
         except Exception as exc:
             # The bag libraries raise many types (ReaderError, apsw errors, struct.error...).
             hint = "; an unindexed ROS 1 bag needs `rosbag reindex`" if bag_format == "ros1" else ""

@@ -30,6 +30,8 @@ from vcrl.sil.bags import (
     BagError,
     OdometryLayout,
     _odometry_fields,
+    _RosbagsStorage,
+    _ScannedMcap,
     open_bag,
     yaw_of_quaternion,
 )
@@ -155,11 +157,9 @@ def test_foreign_odometry_type_is_named(tmp_path: Path) -> None:
 
 def test_unknown_type_without_definition(tmp_path: Path) -> None:
     """A type without an embedded definition and unknown to the type store fails on read, naming the topic."""
-    from vcrl.sil.bags import _SalvagedMcap
-
     path = write_bag(tmp_path / "bag", "ros2-mcap", [odometry_stream("ros2-mcap", arc(n=5))])
     mcap = path / "bag.mcap"
-    salvaged = _SalvagedMcap(mcap)
+    salvaged = _ScannedMcap.salvaged(mcap)
     salvaged.topics = {
         name: dataclasses.replace(t, msgtype="acme_msgs/msg/Odom") for name, t in salvaged.topics.items()
     }
@@ -432,11 +432,54 @@ def test_a_small_mcap_is_read_in_the_order_rosbags_reads_it(tmp_path: Path) -> N
                                                             angular=vector(x=0.0, y=0.0, z=0.0)), "geometry_msgs/msg/Twist"))
             if i % 100 == 0:
                 writer.write(text, ns - 5, store.serialize_cdr(string(data=f"note {i}"), "std_msgs/msg/String"))
+    topics = ["/odom", "/cmd_vel", "/notes"]
+    rosbags = _RosbagsStorage(path, "ros2-mcap", None)
+    try:
+        for target in (path, path / "mixed.mcap"):  # the bag directory, and its file alone
+            with open_bag(target) as bag:
+                storage = bag._storage
+                assert isinstance(storage, _ScannedMcap)  # read in one pass, without rosbags' reader
+                fast = list(storage.raw(topics))
+                assert list(rosbags.raw(topics)) == fast
+                assert bag.topics == rosbags.topics and not bag.truncated
+                for msgtype in (ODOM_TYPE, "geometry_msgs/msg/Twist", "std_msgs/msg/String"):
+                    assert storage.definition_digest(msgtype) == rosbags.definition_digest(msgtype)
+                raw = [m for t, _, m in fast if t == "/cmd_vel"][7]
+                # Each type store generates its own classes: the same message reads the same.
+                assert repr(storage.deserialize("/cmd_vel", raw)) == repr(rosbags.deserialize("/cmd_vel", raw))
+                assert [n for _, n, _ in fast] == sorted(n for _, n, _ in fast) and len(fast) == 6030
+        assert storage.definition_digest(ODOM_TYPE) == ODOMETRY_RIHS01
+    finally:
+        rosbags.close()
+
+
+@pytest.mark.parametrize(
+    ("edit", "why"),
+    [
+        (lambda info: info.update(message_count=info["message_count"] + 1), "a total the file does not hold"),
+        (lambda info: info["topics_with_message_count"][0].update(message_count=4), "a topic count it does not hold"),
+        (lambda info: info.update(relative_file_paths=["other.mcap"]), "another file"),
+        (lambda info: info.update(version=10), "a version rosbags does not read"),
+        (lambda info: info["topics_with_message_count"][0]["topic_metadata"].update(type="acme_msgs/msg/Odom"),
+         "another type"),
+        (lambda info: info["topics_with_message_count"][0]["topic_metadata"].update(
+            type_description_hash="RIHS01_" + "0" * 64), "another definition hash"),
+        (lambda info: info.pop("topics_with_message_count"), "no topics"),
+    ],
+)
+def test_a_bag_whose_metadata_disagrees_with_its_file_goes_to_rosbags(tmp_path: Path, edit: object, why: str) -> None:
+    """What rosbags would check is checked: any disagreement and rosbags reads (or refuses) the bag itself."""
+    import yaml
+
+    path = write_bag(tmp_path / "bag", "ros2-mcap", [odometry_stream("ros2-mcap", arc(n=5))])
     with open_bag(path) as bag:
-        storage = bag._storage
-        topics = ["/odom", "/cmd_vel", "/notes"]
-        fast = list(storage.raw(topics))
-        assert storage._scan is not None  # read in one pass
-        storage._mcap = None  # now through rosbags
-        assert list(storage.raw(topics)) == fast
-        assert [n for _, n, _ in fast] == sorted(n for _, n, _ in fast) and len(fast) == 6030
+        assert isinstance(bag._storage, _ScannedMcap), "the unedited bag is read in one pass"
+    metadata = path / "metadata.yaml"
+    tree = yaml.safe_load(metadata.read_text())
+    edit(tree["rosbag2_bagfile_information"])  # type: ignore[operator]
+    metadata.write_text(yaml.safe_dump(tree))
+    try:
+        with open_bag(path) as bag:
+            assert isinstance(bag._storage, _RosbagsStorage), why
+    except BagError as exc:
+        assert str(exc).startswith(f"{path}: cannot open the ros2-mcap bag: "), why
