@@ -657,8 +657,8 @@ class _ScannedMcap(_Storage):
     def complete(cls, target: Path, file: Path) -> _ScannedMcap | None:
         """The whole bag `target` (its directory, or the file itself) whose one storage file is `file`;
         None when rosbags should read it: a larger file, records that end early or that it would read
-        differently (a channel or message without its schema or channel, a definition that is not a
-        .msg text, another encoding), or a metadata.yaml that disagrees with the file in any point
+        differently (a channel or message without its schema or channel, a topic of two types, a
+        definition that is not a .msg text, another encoding), or a metadata.yaml that disagrees with the file in any point
         rosbags checks (files, storage, counts, types, definition hashes)."""
         from rosbags.rosbag2.storage_mcap import decompress
         from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -679,6 +679,8 @@ class _ScannedMcap(_Storage):
         storage = cls(found, typestore)
         if not storage._counts.keys() <= channels.keys():
             return None  # a message on a channel the file never declares
+        if len({(topic, schemas[sid][0]) for topic, sid, _ in channels.values()}) != len(storage.topics):
+            return None  # a topic on channels of different types: rosbags says what it makes of that
         if target.is_dir() and not storage._agrees_with_metadata(target, file):
             return None
         return storage

@@ -483,3 +483,22 @@ def test_a_bag_whose_metadata_disagrees_with_its_file_goes_to_rosbags(tmp_path: 
             assert isinstance(bag._storage, _RosbagsStorage), why
     except BagError as exc:
         assert str(exc).startswith(f"{path}: cannot open the ros2-mcap bag: "), why
+
+
+def test_a_topic_on_channels_of_two_types_goes_to_rosbags(tmp_path: Path) -> None:
+    """The one-pass reader takes a topic to have one type; a bag that says otherwise is rosbags' to read."""
+    store = typestore_of("ros2-mcap")
+    string = store.types["std_msgs/msg/String"]
+    path = tmp_path / "mixed"
+    with Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        odom = writer.add_connection("/odom", ODOM_TYPE, typestore=store)
+        notes = writer.add_connection("/odom", "std_msgs/msg/String", typestore=store)
+        writer.write(odom, EPOCH_NS, store.serialize_cdr(
+            odometry_message(store, "ros2-mcap", EPOCH_NS, 0, 0.0, 0.0, 1.0, 0.0), ODOM_TYPE))
+        writer.write(notes, EPOCH_NS + 1, store.serialize_cdr(string(data="not odometry"), "std_msgs/msg/String"))
+    for target in (path, path / "mixed.mcap"):  # its metadata.yaml lists both; the file alone says it too
+        try:
+            with open_bag(target) as bag:
+                assert isinstance(bag._storage, _RosbagsStorage)
+        except BagError as exc:
+            assert str(exc).startswith(f"{target}: cannot open the ros2-mcap bag: ")
