@@ -615,10 +615,19 @@ class _ScannedMcap(_Storage):
     file's order (it sorts each chunk and merges the chunks, earlier chunk first on a tie).
     """
 
-    def __init__(self, found: mcapio.Scan, typestore: Any, diagnosis: str | None = None,
-                 warnings: Sequence[str] = ()) -> None:
+    def __init__(self, found: mcapio.Scan) -> None:
+        from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
         self._topic_of = {cid: topic for cid, (topic, sid, _) in found.channels.items() if sid in found.schemas}
-        self._typestore = typestore
+        # The definitions the file embeds, as rosbags' AnyReader builds its type store from them.
+        types: dict[str, Any] = {}
+        for name, encoding, text in found.schemas.values():
+            if encoding == "ros2msg":
+                types.update(get_types_from_msg(text, name))
+            elif encoding == "ros2idl":
+                types.update(get_types_from_idl(text))
+        self._typestore = get_typestore(Stores.EMPTY)
+        self._typestore.register(types)
         self.ros1 = False
         self._messages = sorted(found.messages, key=operator.itemgetter(1))
         self._counts = counts = collections.Counter(map(operator.itemgetter(0), self._messages))
@@ -629,26 +638,16 @@ class _ScannedMcap(_Storage):
             count = counts.get(channel_id, 0) + (known.count if known else 0)
             msgtype = found.schemas[found.channels[channel_id][1]][0]
             self.topics[topic] = Topic(topic, msgtype, count)
-        self.diagnosis = diagnosis
-        self.warnings = list(warnings)
+        self.warnings = []
 
     @classmethod
     def salvaged(cls, path: Path, expected: int | None = None) -> _ScannedMcap:
         """The readable part of the cut file `path` (`expected`: the message count metadata.yaml lists)."""
         from rosbags.rosbag2.storage_mcap import decompress
-        from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
         data = path.read_bytes()
         found = mcapio.scan(data, decompress=decompress, read_cut_chunk=True)
-        types: dict[str, Any] = {}
-        for name, encoding, text in found.schemas.values():
-            if encoding == "ros2msg":
-                types.update(get_types_from_msg(text, name))
-            elif encoding == "ros2idl":
-                types.update(get_types_from_idl(text))
-        typestore = get_typestore(Stores.EMPTY)
-        typestore.register(types)
-        storage = cls(found, typestore)
+        storage = cls(found)
         diagnosis = _salvage_diagnosis(len(data), found, storage._messages, expected)
         storage.diagnosis, storage.warnings = diagnosis, [f"{path}: {diagnosis}"]
         return storage
@@ -658,10 +657,9 @@ class _ScannedMcap(_Storage):
         """The whole bag `target` (its directory, or the file itself) whose one storage file is `file`;
         None when rosbags should read it: a larger file, records that end early or that it would read
         differently (a channel or message without its schema or channel, a topic of two types, a
-        definition that is not a .msg text, another encoding), or a metadata.yaml that disagrees with the file in any point
-        rosbags checks (files, storage, counts, types, definition hashes)."""
+        definition that is not a .msg text, another encoding), or a metadata.yaml that disagrees with
+        the file in any point rosbags checks (files, storage, counts, types, definition hashes)."""
         from rosbags.rosbag2.storage_mcap import decompress
-        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
         if file.stat().st_size > FAST_MCAP_MAX_BYTES:
             return None
@@ -671,12 +669,7 @@ class _ScannedMcap(_Storage):
                 or any(sid not in schemas or encoding != "cdr" for _, sid, encoding in channels.values())
                 or any(encoding != "ros2msg" or not text for _, encoding, text in schemas.values())):
             return None
-        types: dict[str, Any] = {}
-        for name, _, text in schemas.values():
-            types.update(get_types_from_msg(text, name))
-        typestore = get_typestore(Stores.EMPTY)
-        typestore.register(types)
-        storage = cls(found, typestore)
+        storage = cls(found)
         if not storage._counts.keys() <= channels.keys():
             return None  # a message on a channel the file never declares
         if len({(topic, schemas[sid][0]) for topic, sid, _ in channels.values()}) != len(storage.topics):
